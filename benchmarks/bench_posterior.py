@@ -28,9 +28,9 @@ import torch
 from scipy.linalg import solve_triangular
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.export import export_posterior
-from flatgp_torch.models import ControlAffineGP
-from flatgp_torch.posterior import AffinePosterior, load_posterior
+from flatgp_torch.gp.export import export_posterior
+from flatgp_torch.gp.models import ControlAffineGP
+from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 
 STATE_DIM = 3
 

@@ -26,7 +26,7 @@ from collections.abc import Callable
 import torch
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.models import ControlAffineGP, fit_gp, restart_batch_size
+from flatgp_torch.gp.models import ControlAffineGP, fit_gp, restart_batch_size
 
 RESTARTS = 8
 

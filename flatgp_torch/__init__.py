@@ -5,25 +5,51 @@ A control-affine Gaussian process learns the flat input
 probabilistic feedback-linearising controller with a CLF stability filter solved as an SOCP.
 
 Public names are imported lazily (PEP 562), so that ``import flatgp_torch`` and the numpy-only
-runtime (:func:`load_posterior`, the controllers) never import torch.
+runtime (:func:`load_posterior`, the controllers) never import torch; the ``TYPE_CHECKING``
+block below declares the same names statically for type checkers and IDEs
+(``tests/test_layers.py`` checks that it and ``_EXPORTS`` agree).
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
+from flatgp_torch._version import __version__
+
+if TYPE_CHECKING:
+    from flatgp_torch import (
+        config,
+        control,
+        data,
+        estimation,
+        figures,
+        gp,
+        pipelines,
+        references,
+        report,
+        sensors,
+        simulation,
+        systems,
+    )
+    from flatgp_torch.estimation import FlatStateEKF
+    from flatgp_torch.gp.export import export_posterior
+    from flatgp_torch.gp.kernels import ControlAffineKernel
+    from flatgp_torch.gp.means import AffineMean
+    from flatgp_torch.gp.models import ControlAffineGP, FitRecord, fit_gp
+    from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+    from flatgp_torch.simulation import Rollout, simulate, simulate_batch
+
 
 _EXPORTS: dict[str, str] = {
-    "ControlAffineKernel": "flatgp_torch.kernels",
-    "AffineMean": "flatgp_torch.means",
-    "ControlAffineGP": "flatgp_torch.models",
-    "fit_gp": "flatgp_torch.models",
-    "FitRecord": "flatgp_torch.models",
-    "export_posterior": "flatgp_torch.export",
-    "load_posterior": "flatgp_torch.posterior",
-    "AffinePosterior": "flatgp_torch.posterior",
+    "ControlAffineKernel": "flatgp_torch.gp.kernels",
+    "AffineMean": "flatgp_torch.gp.means",
+    "ControlAffineGP": "flatgp_torch.gp.models",
+    "fit_gp": "flatgp_torch.gp.models",
+    "FitRecord": "flatgp_torch.gp.models",
+    "export_posterior": "flatgp_torch.gp.export",
+    "load_posterior": "flatgp_torch.gp.posterior",
+    "AffinePosterior": "flatgp_torch.gp.posterior",
     "FlatStateEKF": "flatgp_torch.estimation",
     "simulate": "flatgp_torch.simulation",
     "Rollout": "flatgp_torch.simulation",
@@ -40,10 +66,37 @@ _SUBMODULES = {
     "config",
     "report",
     "figures",
+    "gp",
     "pipelines",
 }
 
-__all__ = ["__version__", *sorted(_EXPORTS), *sorted(_SUBMODULES)]
+__all__ = [
+    "AffineMean",
+    "AffinePosterior",
+    "ControlAffineGP",
+    "ControlAffineKernel",
+    "FitRecord",
+    "FlatStateEKF",
+    "Rollout",
+    "__version__",
+    "config",
+    "control",
+    "data",
+    "estimation",
+    "export_posterior",
+    "figures",
+    "fit_gp",
+    "gp",
+    "load_posterior",
+    "pipelines",
+    "references",
+    "report",
+    "sensors",
+    "simulate",
+    "simulate_batch",
+    "simulation",
+    "systems",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -1,13 +1,34 @@
 r"""Tracking controllers for flat systems: the Riccati CLF, the SOCP stability filter, baselines.
 
 Names are imported lazily (PEP 562): ``import flatgp_torch.control`` imports neither cvxpy nor
-torch; cvxpy is imported only when the Clarabel path of the filter is first used.
+torch; cvxpy is imported only when the Clarabel path of the filter is first used. The
+``TYPE_CHECKING`` block declares the same names statically for type checkers and IDEs.
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from flatgp_torch.control.clf import ClfDesign, integrator_chain, lqr_clf
+    from flatgp_torch.control.controllers import (
+        CONTROLLERS,
+        ClosedForm,
+        ConstrainedQP,
+        Controller,
+        NominalLQR,
+        RobustLQR,
+        SocpController,
+        make_controller,
+    )
+    from flatgp_torch.control.socp import (
+        ExactFilter,
+        FilterSolution,
+        SocpFilter,
+        solve_filter,
+        solve_filter_batch,
+    )
 
 _EXPORTS: dict[str, str] = {
     "ClfDesign": "flatgp_torch.control.clf",
@@ -28,7 +49,24 @@ _EXPORTS: dict[str, str] = {
     "CONTROLLERS": "flatgp_torch.control.controllers",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "CONTROLLERS",
+    "ClfDesign",
+    "ClosedForm",
+    "ConstrainedQP",
+    "Controller",
+    "ExactFilter",
+    "FilterSolution",
+    "NominalLQR",
+    "RobustLQR",
+    "SocpController",
+    "SocpFilter",
+    "integrator_chain",
+    "lqr_clf",
+    "make_controller",
+    "solve_filter",
+    "solve_filter_batch",
+]
 
 
 def __getattr__(name: str) -> Any:

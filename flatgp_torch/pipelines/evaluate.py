@@ -35,8 +35,8 @@ from tqdm import tqdm
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig
 from flatgp_torch.control.controllers import Controller
+from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.posterior import AffinePosterior, load_posterior
 from flatgp_torch.rundir import RunDirectory, latest_run
 from flatgp_torch.simulation import Rollout, simulate_batch
 

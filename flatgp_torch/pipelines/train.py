@@ -40,9 +40,9 @@ from flatgp_torch.config import ExperimentConfig, KernelConfig
 from flatgp_torch.control.controllers import make_controller
 from flatgp_torch.data import TrainingData, collect_training_data, evenly_spaced_indices
 from flatgp_torch.figures import Line, line_plot
+from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.evaluate import EXPERIMENT_METADATA_KEY, POSTERIOR_FILE
-from flatgp_torch.posterior import load_posterior
 from flatgp_torch.rundir import RunDirectory
 from flatgp_torch.simulation import Rollout, simulate
 
@@ -193,8 +193,8 @@ def _beta_half(config: ExperimentConfig) -> float:
 def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
     import torch
 
-    from flatgp_torch.means import AffineMean
-    from flatgp_torch.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.means import AffineMean
+    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
 
     config = components.config.gp
     dtype = getattr(torch, config.dtype)
@@ -267,7 +267,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
     with run.stage("fit"):
         model, record = _fit(components, data)
     with run.stage("export"):
-        from flatgp_torch.export import export_posterior
+        from flatgp_torch.gp.export import export_posterior
 
         posterior_path = export_posterior(
             model,

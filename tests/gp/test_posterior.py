@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 import safetensors.numpy
 import torch
-from gp_models import assert_matches_gpytorch, block, gpytorch_predict, make_model
 from gpytorch.means import ConstantMean
 
-from flatgp_torch._np_kernels import StationaryKernel
 from flatgp_torch._psd import project_psd, project_psd_2x2_floats
-from flatgp_torch.export import export_posterior
-from flatgp_torch.means import AffineMean
-from flatgp_torch.posterior import AffinePosterior, load_posterior
+from flatgp_torch.gp.export import export_posterior
+from flatgp_torch.gp.means import AffineMean
+from flatgp_torch.gp.np_kernels import StationaryKernel
+from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.systems import make_system
+from tests.helpers.gp_models import assert_matches_gpytorch, block, gpytorch_predict, make_model
 
 
 @pytest.mark.parametrize(("m", "num_train"), [(1, 60), (2, 60), (1, 600)])

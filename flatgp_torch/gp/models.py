@@ -1,7 +1,7 @@
 r"""The control-affine exact GP and its marginal-likelihood fit with batched restarts.
 
 :class:`ControlAffineGP` models the flat input :math:`v = \psi(z, u)` with the kernel of
-:class:`~flatgp_torch.kernels.ControlAffineKernel`; :func:`fit_gp` maximises the exact log
+:class:`~flatgp_torch.gp.kernels.ControlAffineKernel`; :func:`fit_gp` maximises the exact log
 marginal likelihood per data point,
 
 .. math::
@@ -35,7 +35,7 @@ from linear_operator.utils.errors import NanError, NotPSDError
 from linear_operator.utils.warnings import NumericalWarning
 from tqdm import tqdm
 
-from flatgp_torch.kernels import ControlAffineKernel
+from flatgp_torch.gp.kernels import ControlAffineKernel
 
 __all__ = [
     "LENGTHSCALE_LOWER_BOUND",
@@ -201,7 +201,7 @@ class ControlAffineGP(gpytorch.models.ExactGP):
     :param num_inputs: :math:`m`.
     :param alpha_kernel: :math:`k_\alpha` on :math:`z`, or ``None`` for the default.
     :param beta_kernel: one kernel shared by all inputs or a sequence of ``m``, or ``None``.
-    :param mean_module: prior mean on ``[z, u]`` (e.g. :class:`~flatgp_torch.means.AffineMean`),
+    :param mean_module: prior mean on ``[z, u]`` (e.g. :class:`~flatgp_torch.gp.means.AffineMean`),
         or ``None`` for zero.
     """
 

@@ -12,8 +12,8 @@ import torch
 from gpytorch.constraints import GreaterThan, Interval, Positive
 from gpytorch.kernels import RBFKernel, ScaleKernel
 
-from flatgp_torch.means import AffineMean
-from flatgp_torch.models import (
+from flatgp_torch.gp.means import AffineMean
+from flatgp_torch.gp.models import (
     LENGTHSCALE_LOWER_BOUND,
     NOISE_LOWER_BOUND,
     OUTPUTSCALE_LOWER_BOUND,
@@ -346,8 +346,8 @@ def test_initialise_from_data_tightens_positive_constraints_and_keeps_stricter_o
 
 
 def test_a_vanishing_outputscale_stays_at_its_bound_and_exports(tmp_path) -> None:
-    from flatgp_torch.export import export_posterior
-    from flatgp_torch.posterior import load_posterior
+    from flatgp_torch.gp.export import export_posterior
+    from flatgp_torch.gp.posterior import load_posterior
 
     x, y = control_affine_data(40, seed=23)
     y = y - (1 + 0.5 * torch.cos(x[:, 0])) * x[:, 2]  # no input dependence: beta -> 0 is optimal

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flatgp_torch import _np_kernels
+from flatgp_torch.gp import np_kernels
 
 
 @pytest.mark.parametrize("profile", ["rbf", "matern12", "matern32", "matern52"])
@@ -18,14 +18,14 @@ def test_numpy_profiles_match_closed_forms(profile):
         "matern52": (1 + np.sqrt(5) * r + 5 * r**2 / 3) * np.exp(-np.sqrt(5) * r),
     }[profile]
     np.testing.assert_allclose(
-        _np_kernels.profile_of_squared_distance(profile, r**2), expected, rtol=1e-14
+        np_kernels.profile_of_squared_distance(profile, r**2), expected, rtol=1e-14
     )
 
 
 def test_stationary_kernel_rejects_bad_hyperparameters():
     with pytest.raises(ValueError, match="unknown kernel profile 'periodic'; supported: RBFKernel"):
-        _np_kernels.StationaryKernel("periodic", np.ones(1), 1.0, None)
+        np_kernels.StationaryKernel("periodic", np.ones(1), 1.0, None)
     with pytest.raises(ValueError, match="lengthscale must be a positive 1-D array"):
-        _np_kernels.StationaryKernel("rbf", np.array([1.0, -1.0]), 1.0, None)
+        np_kernels.StationaryKernel("rbf", np.array([1.0, -1.0]), 1.0, None)
     with pytest.raises(ValueError, match="outputscale must be finite and > 0"):
-        _np_kernels.StationaryKernel("rbf", np.ones(1), 0.0, None)
+        np_kernels.StationaryKernel("rbf", np.ones(1), 0.0, None)

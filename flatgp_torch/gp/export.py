@@ -1,7 +1,7 @@
 r"""Export of a fitted control-affine GP (gpytorch) to a posterior file.
 
 The model's hyperparameters are converted into the numpy block kernels of
-:mod:`flatgp_torch._np_kernels`, with which
+:mod:`flatgp_torch.gp.np_kernels`, with which
 
 .. math::
 
@@ -9,8 +9,8 @@ The model's hyperparameters are converted into the numpy block kernels of
     L L^\top = K + \sigma^2 I, \qquad a = (K + \sigma^2 I)^{-1} (y - m(X))
 
 are rebuilt in float64 at the training inputs, so that the runtime
-(:class:`flatgp_torch.posterior.AffinePosterior`) evaluates exactly the kernels the factor was
-built from. The file layout is :mod:`flatgp_torch.posterior_file`. This module, unlike the
+(:class:`flatgp_torch.gp.posterior.AffinePosterior`) evaluates exactly the kernels the factor was
+built from. The file layout is :mod:`flatgp_torch.gp.posterior_file`. This module, unlike the
 runtime, imports torch and gpytorch.
 """
 
@@ -31,10 +31,10 @@ from gpytorch.means import ConstantMean, Mean, ZeroMean
 from gpytorch.models import ExactGP
 from numpy.typing import NDArray
 
-from flatgp_torch._np_kernels import SUPPORTED_KERNELS_TEXT, StationaryKernel
-from flatgp_torch.kernels import ControlAffineKernel
-from flatgp_torch.means import AffineMean
-from flatgp_torch.posterior_file import MeanSpec, PosteriorFile, write_posterior_file
+from flatgp_torch.gp.kernels import ControlAffineKernel
+from flatgp_torch.gp.means import AffineMean
+from flatgp_torch.gp.np_kernels import SUPPORTED_KERNELS_TEXT, StationaryKernel
+from flatgp_torch.gp.posterior_file import MeanSpec, PosteriorFile, write_posterior_file
 
 __all__ = ["export_posterior"]
 

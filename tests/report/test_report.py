@@ -13,7 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib.image import imread
-from result_rows import (
+
+from flatgp_torch import report
+from flatgp_torch.report.statistics import SeedInterval
+from tests.helpers.result_rows import (
     BASE_ERROR,
     OMEGAS,
     SEEDS,
@@ -23,9 +26,6 @@ from result_rows import (
     seed_saturation,
     synthetic_rows,
 )
-
-from flatgp_torch import report
-from flatgp_torch.report.statistics import SeedInterval
 
 
 def synthetic_traces(state_feedback: str = "true") -> list[report.Trace]:

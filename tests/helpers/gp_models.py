@@ -1,7 +1,7 @@
 """Hand-built gpytorch models around a ControlAffineKernel and gpytorch's own predictions of them.
 
 Shared by the tests of the export and of the posterior runtime: the reference is gpytorch's
-exact eval-mode prediction, independent of :mod:`flatgp_torch.models` and of the export.
+exact eval-mode prediction, independent of :mod:`flatgp_torch.gp.models` and of the export.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import torch
 from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
 from gpytorch.means import ConstantMean, ZeroMean
 
-from flatgp_torch.kernels import ControlAffineKernel
+from flatgp_torch.gp.kernels import ControlAffineKernel
 
 BIG = 10**6  # gpytorch.settings.max_cholesky_size: never CG / Lanczos in the reference
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from result_rows import OMEGAS, SEEDS, STEP_TIME, seed_error, synthetic_rows
 
 from flatgp_torch.report.claims import claims
+from tests.helpers.result_rows import OMEGAS, SEEDS, STEP_TIME, seed_error, synthetic_rows
 
 
 def test_claims_percentages_and_ratios() -> None:

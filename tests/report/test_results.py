@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from result_rows import make_row, synthetic_rows
 
 from flatgp_torch.report import results
+from tests.helpers.result_rows import make_row, synthetic_rows
 
 
 def test_results_json_and_csv_round_trip(tmp_path: Path) -> None:

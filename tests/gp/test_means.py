@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-import flatgp_torch.means
-from flatgp_torch.kernels import ControlAffineKernel
-from flatgp_torch.means import AffineMean
+import flatgp_torch.gp.means
+from flatgp_torch.gp.kernels import ControlAffineKernel
+from flatgp_torch.gp.means import AffineMean
 
 DTYPE = torch.float64
 
@@ -141,5 +141,5 @@ def test_bad_arguments_raise_clear_errors() -> None:
 
 
 def test_docstring_example_runs() -> None:
-    result = doctest.testmod(flatgp_torch.means, raise_on_error=True)
+    result = doctest.testmod(flatgp_torch.gp.means, raise_on_error=True)
     assert result.attempted > 0

@@ -27,8 +27,8 @@ runtime projects it onto the PSD cone (:func:`flatgp_torch._psd.project_psd`, th
 Frobenius-nearest PSD matrix), which removes the round-off that could make it indefinite.
 For :math:`m = 1` the paper's coefficients are :math:`\gamma = (c_0, c_1, \Sigma_{00}, 2\Sigma_{01}, \Sigma_{11})`.
 
-The file format is :mod:`flatgp_torch.posterior_file`, the export from gpytorch
-:mod:`flatgp_torch.export`; loading and querying need numpy, scipy and safetensors only.
+The file format is :mod:`flatgp_torch.gp.posterior_file`, the export from gpytorch
+:mod:`flatgp_torch.gp.export`; loading and querying need numpy, scipy and safetensors only.
 """
 
 from __future__ import annotations
@@ -44,13 +44,13 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.blas import dtrmm
 from scipy.linalg.lapack import dtrtri
 
-from flatgp_torch._np_kernels import (
+from flatgp_torch._psd import project_psd, project_psd_2x2_floats
+from flatgp_torch.gp.np_kernels import (
     StationaryKernel,
     profile_of_squared_distance,
     squared_distances,
 )
-from flatgp_torch._psd import project_psd, project_psd_2x2_floats
-from flatgp_torch.posterior_file import MeanSpec, read_posterior_file
+from flatgp_torch.gp.posterior_file import MeanSpec, read_posterior_file
 
 __all__ = ["AffinePosterior", "PriorMean", "load_posterior"]
 
@@ -335,7 +335,7 @@ def _lower_triangular_inverse(factor: FloatArray) -> FloatArray:
 def load_posterior(
     path: str | os.PathLike[str], *, prior_mean: PriorMean | None = None
 ) -> AffinePosterior:
-    r"""Load a file written by :func:`~flatgp_torch.export.export_posterior` (numpy only; never unpickles).
+    r"""Load a file written by :func:`~flatgp_torch.gp.export.export_posterior` (numpy only; never unpickles).
 
     :param path: the ``.safetensors`` file.
     :param prior_mean: required for an ``AffineMean`` exported without a system ``spec`` (and

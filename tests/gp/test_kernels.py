@@ -15,8 +15,8 @@ from gpytorch.test.base_kernel_test_case import BaseKernelTestCase
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import flatgp_torch.kernels
-from flatgp_torch.kernels import ControlAffineKernel
+import flatgp_torch.gp.kernels
+from flatgp_torch.gp.kernels import ControlAffineKernel
 
 DTYPE = torch.float64
 
@@ -314,5 +314,5 @@ def test_bad_arguments_raise_clear_errors() -> None:
 
 
 def test_docstring_example_runs() -> None:
-    result = doctest.testmod(flatgp_torch.kernels, raise_on_error=True)
+    result = doctest.testmod(flatgp_torch.gp.kernels, raise_on_error=True)
     assert result.attempted > 0

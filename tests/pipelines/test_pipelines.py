@@ -16,6 +16,7 @@ from flatgp_torch.cli import evaluate_main, train_main
 from flatgp_torch.config import config_hash, load_config
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.data import TrainingData
+from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.pipelines.components import build_components, reference_from_config
 from flatgp_torch.pipelines.evaluate import (
     ControllerBank,
@@ -24,11 +25,10 @@ from flatgp_torch.pipelines.evaluate import (
     rollout_specs,
 )
 from flatgp_torch.pipelines.train import PosteriorCheck, split_indices
-from flatgp_torch.posterior import load_posterior
 from flatgp_torch.rundir import read_manifest
 from flatgp_torch.simulation import simulate, simulate_batch
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 QUICK = REPO / "configs" / "quick.yaml"
 #: quick.yaml's fit is Adam (lr 0.3, 60 steps, as its comment says); the default is L-BFGS.
 QUICK_FIT = ["gp.optimizer=adam"]
@@ -374,8 +374,8 @@ def test_a_non_finite_line_search_on_real_data_no_longer_kills_the_fit(
     import torch
 
     from flatgp_torch.data import TrainingData
-    from flatgp_torch.means import AffineMean
-    from flatgp_torch.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.means import AffineMean
+    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
 
     train, _ = quick_runs
     data = TrainingData.load(train / "dataset.npz")

@@ -18,7 +18,7 @@ flat state :math:`z`, one lengthscale per active dimension (ARD) or one shared, 
     f_{5/2}(r) = \left(1 + \sqrt{5} r + \tfrac{5}{3} r^2\right) e^{-\sqrt{5} r},
 
 exactly GPyTorch's ``RBFKernel`` and ``MaternKernel(nu)``. This module is numpy-only; the
-conversion from GPyTorch modules lives in :mod:`flatgp_torch.export`.
+conversion from GPyTorch modules lives in :mod:`flatgp_torch.gp.export`.
 """
 
 from __future__ import annotations

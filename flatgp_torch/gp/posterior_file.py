@@ -33,9 +33,9 @@ import safetensors.numpy
 from numpy.typing import NDArray
 from safetensors import SafetensorError
 
-from flatgp_torch import __version__
-from flatgp_torch._np_kernels import StationaryKernel
+from flatgp_torch._version import __version__
 from flatgp_torch.atomic import atomic_path
+from flatgp_torch.gp.np_kernels import StationaryKernel
 
 __all__ = [
     "MEAN_KINDS",

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import safetensors.numpy
 import torch
-from gp_models import assert_matches_gpytorch, block, make_model
 from gpytorch.kernels import MaternKernel, PeriodicKernel, RBFKernel, ScaleKernel
 from gpytorch.means import ConstantMean, LinearMean, ZeroMean
 
-from flatgp_torch.export import export_posterior
-from flatgp_torch.posterior import load_posterior
-from flatgp_torch.posterior_file import SCHEMA_VERSION
+from flatgp_torch.gp.export import export_posterior
+from flatgp_torch.gp.posterior import load_posterior
+from flatgp_torch.gp.posterior_file import SCHEMA_VERSION
+from tests.helpers.gp_models import assert_matches_gpytorch, block, make_model
 
 
 @pytest.mark.parametrize("profile", ["rbf", 0.5, 1.5, 2.5])
@@ -111,7 +111,7 @@ def test_unsupported_models_are_refused(tmp_path, rng):
 
 
 def test_fitted_control_affine_gp_matches_gpytorch(tmp_path, rng):
-    from flatgp_torch.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
 
     x = rng.uniform(-2, 2, (80, 3))
     y = np.sin(x[:, 0]) + (1.5 + np.cos(x[:, 1])) * x[:, 2] + 0.05 * rng.standard_normal(80)
@@ -123,7 +123,7 @@ def test_fitted_control_affine_gp_matches_gpytorch(tmp_path, rng):
 def test_float32_model_is_exported_in_float64(tmp_path, rng):
     import copy
 
-    from flatgp_torch.models import ControlAffineGP
+    from flatgp_torch.gp.models import ControlAffineGP
 
     x = rng.uniform(-2, 2, (50, 3))
     y = np.sin(x[:, 0]) + x[:, 2]

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from flatgp_torch._np_kernels import StationaryKernel
-from flatgp_torch.posterior_file import (
+from flatgp_torch.gp.np_kernels import StationaryKernel
+from flatgp_torch.gp.posterior_file import (
     SCHEMA_VERSION,
     MeanSpec,
     PosteriorFile,

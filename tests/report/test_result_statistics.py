@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from result_rows import (
+
+from flatgp_torch.report import statistics as result_statistics
+from tests.helpers.result_rows import (
     OMEGAS,
     SEEDS,
     expected_interval,
@@ -17,8 +19,6 @@ from result_rows import (
     seed_saturation,
     synthetic_rows,
 )
-
-from flatgp_torch.report import statistics as result_statistics
 
 
 def test_error_tables_match_student_t_intervals() -> None:
