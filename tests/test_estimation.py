@@ -19,6 +19,7 @@ from flatgp_torch.estimation import (
     rts_smooth,
     transition_matrix,
 )
+from tests.helpers.budget import examples
 
 
 class LinearSensor:
@@ -313,7 +314,7 @@ def test_run_with_a_process_model_uses_the_filters_own_estimates() -> None:
     assert np.max(np.abs(plain.v - result.v)) > 0.1  # the model's jumps did enter
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     n=st.integers(1, 5),
     log_dt=st.floats(-3.0, 0.0),

@@ -17,6 +17,7 @@ from flatgp_torch.references import (
     TimeSine,
     make_reference,
 )
+from tests.helpers.budget import examples
 
 ORDER = 5  # n + 1 for the fourth-order flexible joint
 
@@ -39,7 +40,7 @@ finite = st.floats(-3.0, 3.0, allow_nan=False)
 frequency = st.floats(0.1, 3.0)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(amplitude=finite, omega=frequency, phase=finite, offset=finite)
 def test_sinusoid_matches_finite_differences(amplitude, omega, phase, offset) -> None:
     reference = Sinusoid(amplitude, omega, phase, offset)
@@ -50,7 +51,7 @@ def test_sinusoid_matches_finite_differences(amplitude, omega, phase, offset) ->
     )
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(amplitude=finite, omega=frequency)
 def test_time_sine_matches_finite_differences(amplitude, omega) -> None:
     reference = TimeSine(amplitude, omega)
@@ -59,7 +60,7 @@ def test_time_sine_matches_finite_differences(amplitude, omega) -> None:
     assert reference.derivatives(t, 0)[0] == pytest.approx(amplitude * t * math.sin(omega * t))
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(
     terms=st.lists(st.tuples(finite, frequency, finite), min_size=1, max_size=4),
     offset=finite,
@@ -74,7 +75,7 @@ def test_sum_of_sines_is_the_sum_of_its_sinusoids(terms, offset) -> None:
     np.testing.assert_allclose(reference.derivatives(times, ORDER), parts, atol=1e-12)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(
     height=finite,
     start=finite,

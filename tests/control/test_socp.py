@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from flatgp_torch.control import socp as socp_module
 from flatgp_torch.control.socp import ExactFilter, SocpFilter, solve_filter, solve_filter_batch
+from tests.helpers.budget import examples
 
 BETA_HALF = 2.0
 RHO = 625.0
@@ -294,7 +295,7 @@ def test_exact_beats_a_fine_grid():
         assert abs(solution.u[i] - grid[np.argmin(values)]) < 1e-3
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(
     data=st.lists(st.floats(-10, 10), min_size=9, max_size=9),
     log_scale=st.floats(-8, 1),

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 import flatgp_torch.gp.kernels
 from flatgp_torch.gp.kernels import ControlAffineKernel
+from tests.helpers.budget import examples
 
 DTYPE = torch.float64
 
@@ -273,7 +274,7 @@ def test_priors_of_sub_kernels_are_registered() -> None:
     assert kernel.is_stationary is False
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     num_points=st.integers(2, 30),
