@@ -23,6 +23,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "flatgp_torch"
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("flatgp_torch._version", "flatgp_torch._array", "flatgp_torch._psd", "flatgp_torch.atomic"),
     ("flatgp_torch.systems", "flatgp_torch.references", "flatgp_torch.gp.np_kernels"),
+    ("flatgp_torch.gp.defaults",),
     ("flatgp_torch.gp.posterior_file", "flatgp_torch.sensors"),
     ("flatgp_torch.gp", "flatgp_torch.estimation", "flatgp_torch.control"),
     ("flatgp_torch.simulation",),
@@ -32,7 +33,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("flatgp_torch.cli",),
     ("flatgp_torch",),
 )
-# The numpy runtime of the GP side: never torch, never a training module.
+# The torch-free half of the GP side (numpy runtime, shared defaults): never torch, never a training module.
 RUNTIME = (
     "flatgp_torch.gp.np_kernels",
     "flatgp_torch.gp.posterior_file",
