@@ -137,10 +137,7 @@ def _cdf(z: float, mean_x: float, mean_y: float, std_x: float, std_y: float, rho
         # Z = X / mu_y is Gaussian N(mu_x / mu_y, std_x^2 / mu_y^2).
         return _normal_cdf((z - mean_x / mean_y) * abs(mean_y) / std_x)
     if std_x == 0.0:
-        # Z = mu_x / Y <= z  <=>  mu_x - z Y <= 0 with Y > 0, or >= 0 with Y < 0.
-        rho = 0.0
-        if z == 0.0:  # mu_x / Y <= 0: Y has the opposite sign of mu_x (mu_x = 0: always)
-            return 1.0 if mean_x == 0.0 else _normal_cdf(-math.copysign(mean_y, mean_x) / std_y)
+        return _reciprocal_cdf(z, mean_x, mean_y, std_y)
     mean_w = mean_x - z * mean_y
     std_w = math.sqrt(
         max(std_x * std_x - 2.0 * rho * z * std_x * std_y + z * z * std_y * std_y, 0.0)
@@ -149,6 +146,24 @@ def _cdf(z: float, mean_x: float, mean_y: float, std_x: float, std_y: float, rho
     k = mean_y / std_y
     corr = (rho * std_x - z * std_y) / std_w
     return min(max(1.0 - 2.0 * _owen_sum(h, k, -corr), 0.0), 1.0)
+
+
+def _reciprocal_cdf(z: float, mean_x: float, mean_y: float, std_y: float) -> float:
+    r""":math:`\Pr\{\mu_x / Y \le z\}`, :math:`Y \sim \mathcal N(\mu_y, \sigma_y^2)`,
+    :math:`\sigma_y > 0`: the events :math:`\{Y > 0, \mu_x \le zY\}` and
+    :math:`\{Y < 0, \mu_x \ge zY\}` written as intervals of :math:`Y` around :math:`t = \mu_x/z`."""
+
+    def below(y: float) -> float:
+        return _normal_cdf((y - mean_y) / std_y)
+
+    if mean_x == 0.0:
+        return 1.0 if z >= 0.0 else 0.0
+    if z == 0.0:  # mu_x / Y <= 0: Y has the sign opposite to mu_x
+        return below(0.0) if mean_x > 0.0 else 1.0 - below(0.0)
+    t = mean_x / z
+    if z > 0.0:
+        return (1.0 - below(t)) + below(0.0) if t > 0.0 else (1.0 - below(0.0)) + below(t)
+    return below(t) - below(0.0) if t > 0.0 else below(0.0) - below(t)
 
 
 def ratio_density(
