@@ -92,19 +92,19 @@ def inverse_posterior_arrays(model: InverseGP) -> dict[str, FloatArray]:
     ``mean_constant`` :math:`m` (shape ``()``), computed with an exact Cholesky factorisation.
     """
     with torch.no_grad():
-        x = model.train_inputs[0].to(torch.float64)
-        y = model.train_targets.to(torch.float64)
+        x = model.train_inputs[0].detach().to(torch.float64)
+        y = model.train_targets.detach().to(torch.float64)
         base = model.covar_module.base_kernel
-        lengthscale = base.lengthscale.to(torch.float64).reshape(-1)
-        outputscale = model.covar_module.outputscale.to(torch.float64)
-        noise = model.likelihood.noise.to(torch.float64).reshape(())
+        lengthscale = base.lengthscale.detach().to(torch.float64).reshape(-1)
+        outputscale = model.covar_module.outputscale.detach().to(torch.float64)
+        noise = model.likelihood.noise.detach().to(torch.float64).reshape(())
         scaled = x / lengthscale
         gram = outputscale * torch.exp(
             -0.5 * (scaled[:, None, :] - scaled[None, :, :]).square().sum(dim=-1)
         )
         factor = torch.linalg.cholesky(gram + noise * torch.eye(x.shape[0], dtype=x.dtype))
         mean = (
-            model.mean_module.constant.to(torch.float64).reshape(())
+            model.mean_module.constant.detach().to(torch.float64).reshape(())
             if isinstance(model.mean_module, ConstantMean)
             else torch.zeros((), dtype=torch.float64)
         )

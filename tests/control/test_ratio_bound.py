@@ -61,7 +61,7 @@ def test_cdf_equals_monte_carlo(case: tuple) -> None:
 @pytest.mark.parametrize("case", CASES[:4])
 def test_cdf_equals_the_integral_of_hinkleys_density(case: tuple) -> None:
     for low, high in [(-3.0, -0.5), (-0.5, 0.4), (0.4, 2.5)]:
-        area, error = integrate.quad(lambda z: ratio_density(z, *case), low, high, epsabs=1e-13)
+        area, _ = integrate.quad(lambda z: ratio_density(z, *case), low, high, epsabs=1e-13)
         assert ratio_cdf(high, *case) - ratio_cdf(low, *case) == pytest.approx(area, abs=1e-9)
     tail, _ = integrate.quad(lambda z: ratio_density(z, *case), -np.inf, 0.0, epsabs=1e-13)
     assert ratio_cdf(0.0, *case) == pytest.approx(tail, abs=1e-8)
