@@ -1,6 +1,8 @@
-"""Per-step cost of the robust LQR of [5]: inverse-GP posterior with its v-derivative, plus the bound.
+r"""Per-step cost of the robust LQR of [5]: inverse-GP posterior with its v-derivative, plus the bound.
 
-Run: ``python benchmarks/bench_robust.py`` (``--num-train 250 --repeats 20000``).
+Run: ``python benchmarks/bench_robust.py`` (``--num-train 250 --repeats 20000``), and
+``python benchmarks/bench_robust.py --errors-in-variables configs/quadrotor_1d.yaml`` for the
+errors-in-variables measurement (about a minute).
 
 Rows (median and 99th percentile of the wall time per call, interleaved so that a change of load
 hits all alike, BLAS pinned to one thread):
@@ -13,6 +15,16 @@ hits all alike, BLAS pinned to one thread):
 
 The posterior is built from a random training set with the SE-ARD kernel; its cost does not
 depend on the data.
+
+**Errors in variables** (``--errors-in-variables CONFIG``): the config's training run (its
+reference, sensor, EKF, seed and training split), then two inverse GPs fitted with the config's
+optimiser settings, one on the simulator's exact ``(z, v)`` and one on the EKF's ``(z_hat, v_hat)``;
+each is evaluated along every evaluation reference (``z_ref(t), v_ref(t)``, the config's duration
+and control period). Printed: the denominator :math:`1 + \partial\mu/\partial v` of the bound
+(median, 5 % and 95 % quantiles, fraction <= 0), its truth :math:`\hat\beta(z)/\beta(z)` (the
+exact :math:`g = \hat\psi(z, \psi^{-1}(z, v)) - v` has :math:`1 + \partial g/\partial v =
+\hat\beta/\beta`), the median :math:`\sigma`, the median bound :math:`c` and the fraction of
+steps at the cap.
 """
 
 from __future__ import annotations
@@ -58,11 +70,108 @@ def timings(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, np.
     return {name: np.array(values) for name, values in record.items()}
 
 
+def fitted_inverse_posterior(config, z: np.ndarray, u: np.ndarray, v: np.ndarray, nominal):
+    """An :class:`InverseGP` on ``(z, u, v)`` fitted with the config's ``gp`` optimiser settings."""
+    import torch
+
+    from flatgp_torch.gp.inverse_model import InverseGP, inverse_posterior, inverse_training_set
+    from flatgp_torch.gp.models import fit_gp
+
+    inputs, targets = inverse_training_set(z, u, v, nominal)
+    model = InverseGP(torch.from_numpy(inputs), torch.from_numpy(targets)).double()
+    fit_gp(
+        model,
+        iterations=config.gp.iterations,
+        lr=config.gp.lr,
+        restarts=config.gp.restarts,
+        seed=config.training.seed,
+        optimizer=config.gp.optimizer,
+        progress=False,
+    )
+    return inverse_posterior(model)
+
+
+def errors_in_variables(config_path: str) -> None:
+    """Exact-data vs EKF-data inverse GP along the evaluation references (module docstring)."""
+    from flatgp_torch.config import load_config
+    from flatgp_torch.data import collect_training_data
+    from flatgp_torch.gp.inverse_model import inverse_training_set
+    from flatgp_torch.pipelines.components import build_components, reference_from_config
+    from flatgp_torch.pipelines.train import split_indices
+
+    config = load_config(config_path)
+    components = build_components(config)
+    training, nominal, plant = config.training, components.nominal, components.plant
+    full = collect_training_data(
+        plant,
+        nominal,
+        reference_from_config(training.reference, "training.reference"),
+        components.sensor(),
+        Q=np.diag(config.lqr.Q),
+        R=config.lqr.R,
+        control_dt=training.control_dt,
+        sim_dt=training.sim_dt,
+        process_noise=config.ekf.process_noise,
+        duration=training.duration,
+        seed=training.seed,
+        smooth=config.ekf.smooth,
+        nominal_input=config.ekf.nominal_input,
+    )
+    keep, _ = split_indices(full.num_points, training.num_points, training.num_held_out)
+    n = components.flat_order
+    evaluation = config.evaluation
+    t = np.arange(0.0, evaluation.duration, evaluation.control_dt)
+    queries = [
+        reference_from_config(
+            {"kind": s.kind, "amplitude": s.amplitude, "omega": omega}, "evaluation"
+        ).flat(t, n)
+        for s in evaluation.scenarios
+        for omega in s.omegas
+    ]
+    z_ref = np.concatenate([z for z, _ in queries])
+    v_ref = np.concatenate([v for _, v in queries])
+    truth = np.asarray(nominal.beta(z_ref) / plant.beta(z_ref), dtype=np.float64)
+    print(f"{config_path}: {keep.size} training points, {v_ref.size} reference points")
+    print(f"true 1 + dg/dv = beta_hat / beta: median {np.median(truth):.4f}")
+    print(
+        f"{'data':<6} {'target rmse':>11} {'median':>7} {'q05':>7} {'q95':>7} {'<= 0':>6} "
+        f"{'sigma':>7} {'c':>8} {'capped':>6}"
+    )
+    with threadpool_limits(limits=1):
+        for label, z, v in (
+            ("exact", full.z_true, full.v_true),
+            ("ekf", full.z, full.v),
+        ):
+            posterior = fitted_inverse_posterior(config, z[keep], full.u[keep], v[keep], nominal)
+            prediction = posterior.predict(z_ref, v_ref)
+            slope = 1.0 + prediction.mean_derivative
+            bounds = [
+                ratio_bound(PROBABILITY, 0.0, y, math.sqrt(s2), math.sqrt(d2))
+                for y, s2, d2 in zip(
+                    slope, prediction.variance, prediction.derivative_variance, strict=True
+                )
+            ]
+            _, exact_targets = inverse_training_set(full.z_true, full.u, full.v_true, nominal)
+            _, targets = inverse_training_set(z, full.u, v, nominal)
+            rmse = float(np.sqrt(np.mean((targets - exact_targets) ** 2)))
+            print(
+                f"{label:<6} {rmse:11.4f} {np.median(slope):7.3f} {np.quantile(slope, 0.05):7.3f} "
+                f"{np.quantile(slope, 0.95):7.3f} {np.mean(slope <= 0):6.1%} "
+                f"{np.median(np.sqrt(prediction.variance)):7.4f} "
+                f"{np.median([b.c for b in bounds]):8.4f} "
+                f"{np.mean([not b.attained for b in bounds]):6.1%}"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-train", type=int, default=250)
     parser.add_argument("--repeats", type=int, default=20000)
+    parser.add_argument("--errors-in-variables", metavar="CONFIG", default=None)
     args = parser.parse_args()
+    if args.errors_in_variables is not None:
+        errors_in_variables(args.errors_in_variables)
+        return
     rng = np.random.default_rng(0)
     posterior = make_posterior(args.num_train, rng)
     queries = rng.uniform(-2.0, 2.0, (64, STATE_DIM + 1))
