@@ -23,8 +23,9 @@ each is evaluated along every evaluation reference (``z_ref(t), v_ref(t)``, the 
 and control period). Printed: the denominator :math:`1 + \partial\mu/\partial v` of the bound
 (median, 5 % and 95 % quantiles, fraction <= 0), its truth :math:`\hat\beta(z)/\beta(z)` (the
 exact :math:`g = \hat\psi(z, \psi^{-1}(z, v)) - v` has :math:`1 + \partial g/\partial v =
-\hat\beta/\beta`), the median :math:`\sigma`, the median bound :math:`c` and the fraction of
-steps at the cap.
+\hat\beta/\beta`), the median latent :math:`\sigma` and the noise std :math:`\sigma_n`, and
+the median bound :math:`c` with its fraction of steps at the cap, for the latent :math:`\sigma^2`
+and for :math:`\sigma^2 + \sigma_n^2` (the authors' ``gp.predict`` includes the noise).
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ def errors_in_variables(config_path: str) -> None:
     print(f"true 1 + dg/dv = beta_hat / beta: median {np.median(truth):.4f}")
     print(
         f"{'data':<6} {'target rmse':>11} {'median':>7} {'q05':>7} {'q95':>7} {'<= 0':>6} "
-        f"{'sigma':>7} {'c':>8} {'capped':>6}"
+        f"{'sigma':>7} {'noise sd':>8} {'c':>8} {'capped':>6} {'c +noise':>8} {'capped':>6}"
     )
     with threadpool_limits(limits=1):
         for label, z, v in (
@@ -145,12 +146,15 @@ def errors_in_variables(config_path: str) -> None:
             posterior = fitted_inverse_posterior(config, z[keep], full.u[keep], v[keep], nominal)
             prediction = posterior.predict(z_ref, v_ref)
             slope = 1.0 + prediction.mean_derivative
-            bounds = [
-                ratio_bound(PROBABILITY, 0.0, y, math.sqrt(s2), math.sqrt(d2))
-                for y, s2, d2 in zip(
-                    slope, prediction.variance, prediction.derivative_variance, strict=True
-                )
-            ]
+            bounds, noisy_bounds = (
+                [
+                    ratio_bound(PROBABILITY, 0.0, y, math.sqrt(s2 + extra), math.sqrt(d2))
+                    for y, s2, d2 in zip(
+                        slope, prediction.variance, prediction.derivative_variance, strict=True
+                    )
+                ]
+                for extra in (0.0, posterior.noise_variance)
+            )
             _, exact_targets = inverse_training_set(full.z_true, full.u, full.v_true, nominal)
             _, targets = inverse_training_set(z, full.u, v, nominal)
             rmse = float(np.sqrt(np.mean((targets - exact_targets) ** 2)))
@@ -158,8 +162,12 @@ def errors_in_variables(config_path: str) -> None:
                 f"{label:<6} {rmse:11.4f} {np.median(slope):7.3f} {np.quantile(slope, 0.05):7.3f} "
                 f"{np.quantile(slope, 0.95):7.3f} {np.mean(slope <= 0):6.1%} "
                 f"{np.median(np.sqrt(prediction.variance)):7.4f} "
-                f"{np.median([b.c for b in bounds]):8.4f} "
-                f"{np.mean([not b.attained for b in bounds]):6.1%}"
+                f"{math.sqrt(posterior.noise_variance):8.4f} "
+                + " ".join(
+                    f"{np.median([b.c for b in found]):8.4f} "
+                    f"{np.mean([not b.attained for b in found]):6.1%}"
+                    for found in (bounds, noisy_bounds)
+                )
             )
 
 

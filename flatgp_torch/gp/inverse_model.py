@@ -89,7 +89,7 @@ def inverse_posterior_arrays(model: InverseGP) -> dict[str, FloatArray]:
 
     ``train_inputs`` :math:`X`, ``weights`` :math:`\alpha = (K + \sigma_n^2 I)^{-1}(y - m)`,
     ``cholesky`` :math:`L` (lower), ``lengthscale`` :math:`\ell`, ``outputscale`` :math:`s` and
-    ``mean_constant`` :math:`m` (shape ``()``), computed with an exact Cholesky factorisation.
+    ``mean_constant`` :math:`m` and ``noise_variance`` :math:`\sigma_n^2` (shape ``()``), computed with an exact Cholesky factorisation.
     """
     with torch.no_grad():
         x = model.train_inputs[0].detach().to(torch.float64)
@@ -116,6 +116,7 @@ def inverse_posterior_arrays(model: InverseGP) -> dict[str, FloatArray]:
         "lengthscale": lengthscale.numpy(),
         "outputscale": outputscale.numpy().reshape(()),
         "mean_constant": mean.numpy(),
+        "noise_variance": noise.numpy(),
     }
 
 
@@ -129,4 +130,5 @@ def inverse_posterior(model: InverseGP) -> InversePosterior:
         arrays["lengthscale"],
         float(arrays["outputscale"]),
         float(arrays["mean_constant"]),
+        float(arrays["noise_variance"]),
     )

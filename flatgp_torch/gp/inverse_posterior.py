@@ -81,6 +81,8 @@ class InversePosterior:
         lengthscale: ``(n + 1,)`` ARD lengthscales :math:`\ell` (the last one is :math:`v`'s).
         outputscale: :math:`s > 0`.
         mean_constant: :math:`m`.
+        noise_variance: :math:`\sigma_n^2`, the likelihood's noise (carried, not added: the
+            predictions are latent; the authors' controller adds it to :math:`\sigma^2`).
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class InversePosterior:
         lengthscale: ArrayLike,
         outputscale: float,
         mean_constant: float = 0.0,
+        noise_variance: float = 0.0,
     ) -> None:
         inputs = np.asarray(train_inputs, dtype=np.float64)
         if inputs.ndim != 2 or inputs.shape[0] < 1 or inputs.shape[1] < 2:
@@ -111,6 +114,8 @@ class InversePosterior:
             raise ValueError(f"lengthscale must be {width} positive numbers, got {lengthscale}")
         if not (np.isfinite(outputscale) and outputscale > 0.0):
             raise ValueError(f"outputscale must be a positive finite number, got {outputscale}")
+        if not (np.isfinite(noise_variance) and noise_variance >= 0.0):
+            raise ValueError(f"noise_variance must be finite and >= 0, got {noise_variance}")
         arrays = (inputs, weights, cholesky, lengthscale)
         if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(mean_constant):
             raise ValueError("the inverse posterior's arrays must be finite")
@@ -121,6 +126,12 @@ class InversePosterior:
         self._outputscale = float(outputscale)
         self._mean_constant = float(mean_constant)
         self._derivative_prior = self._outputscale / lengthscale[-1] ** 2
+        self._noise_variance = float(noise_variance)
+
+    @property
+    def noise_variance(self) -> float:
+        r"""The likelihood's noise variance :math:`\sigma_n^2`."""
+        return self._noise_variance
 
     @property
     def state_dim(self) -> int:

@@ -71,6 +71,7 @@ def test_arrays_are_float64_contiguous_and_consistent(fitted: InverseGP) -> None
     with torch.no_grad():
         gram = fitted.covar_module(fitted.train_inputs[0]).to_dense().numpy()
     noise = float(fitted.likelihood.noise.detach())
+    assert float(arrays["noise_variance"]) == noise == inverse_posterior(fitted).noise_variance
     np.testing.assert_allclose(factor @ factor.T, gram + noise * np.eye(60), atol=1e-10)
     residual = fitted.train_targets.numpy() - float(arrays["mean_constant"])
     np.testing.assert_allclose((gram + noise * np.eye(60)) @ arrays["weights"], residual, atol=1e-8)

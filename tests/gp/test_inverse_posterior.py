@@ -150,6 +150,7 @@ def test_one_query_and_batch_shapes() -> None:
         ({"lengthscale": np.array([1.0, -1.0])}, "lengthscale"),
         ({"outputscale": 0.0}, "outputscale"),
         ({"train_inputs": np.full((2, 2), np.nan)}, "finite"),
+        ({"noise_variance": -1.0}, "noise_variance"),
     ],
 )
 def test_rejects_inconsistent_arrays(change: dict, message: str) -> None:
