@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dtrtrs
 
 FloatArray = NDArray[np.float64]
 
@@ -121,7 +121,7 @@ class InversePosterior:
             raise ValueError("the inverse posterior's arrays must be finite")
         self._scaled_inputs = inputs / lengthscale
         self._weights = weights
-        self._cholesky = np.ascontiguousarray(cholesky)
+        self._cholesky = np.asfortranarray(cholesky)  # LAPACK's layout: no copy per solve
         self._inverse_lengthscale = 1.0 / lengthscale
         self._outputscale = float(outputscale)
         self._mean_constant = float(mean_constant)
@@ -165,9 +165,7 @@ class InversePosterior:
         kernel = self._outputscale * np.exp(-0.5 * np.einsum("bnd,bnd->bn", difference, difference))
         derivative = -difference[:, :, -1] * self._inverse_lengthscale[-1] * kernel
         batch = kernel.shape[0]
-        whitened = solve_triangular(
-            self._cholesky, np.concatenate([kernel, derivative]).T, lower=True, check_finite=False
-        )
+        whitened, _ = dtrtrs(self._cholesky, np.concatenate([kernel, derivative]).T, lower=1)
         white_k, white_d = whitened[:, :batch], whitened[:, batch:]
         result = InversePrediction(
             mean=self._mean_constant + kernel @ self._weights,
