@@ -67,10 +67,12 @@ for :math:`h = k = 0`.
 (their ``bound_computation(0, 1 + dmu/dv, sigma^2, Var[dg/dv], 0, sqrt(1 - delta), c0)``):
 :math:`P` increases from :math:`P(0) = 0` (for :math:`\sigma_x > 0`) to 1, with derivative
 :math:`f_Z(c) + f_Z(-c)`. :func:`ratio_bound` solves it with safeguarded Newton steps inside
-the bracket :math:`[0, c_0]`, started at the Gaussian answer
-:math:`c = \Phi^{-1}(\frac{1+p}{2})\,\sigma_x/|\mu_y|` (exact for :math:`\sigma_y = 0`,
-:math:`\mu_x = 0`), and returns :math:`c_0` with ``attained=False`` when :math:`P(c_0) < p`
-(a heavy tail: the derivative of the learned inverse map may be near 0).
+the bracket :math:`[0, c_0]`, started at
+:math:`c = q\,\sigma_x/|\mu_y| \cdot \sqrt{1 + (q\sigma_y/\mu_y)^2}`,
+:math:`q = \Phi^{-1}(\frac{1+p}{2})`: the Gaussian answer (exact for :math:`\sigma_y = 0`,
+:math:`\mu_x = 0`) widened by the denominator's spread. It returns :math:`c_0` with
+``attained=False`` when :math:`P(c_0) < p` (a heavy tail: the derivative of the learned inverse
+map may be near 0).
 """
 
 from __future__ import annotations
@@ -274,8 +276,12 @@ def ratio_bound(
             return RatioBound(0.0, True, at_zero, 0)
     smooth = std_x > 0.0 and std_y > 0.0
     low, high, cap_checked = 0.0, cap, False
-    gaussian = ndtri(0.5 * (1.0 + probability)) * std_x / abs(mean_y) if mean_y != 0.0 else cap
-    c = min(max(float(gaussian), 0.0), cap)
+    quantile = float(ndtri(0.5 * (1.0 + probability)))
+    if mean_y != 0.0:  # Gaussian answer, widened by the denominator's spread at that quantile
+        start = quantile * std_x / abs(mean_y) * math.hypot(1.0, quantile * std_y / mean_y)
+    else:
+        start = cap
+    c = min(max(start, 0.0), cap)
     steps = 0
     while steps < _MAX_STEPS and high - low > 4.0 * math.ulp(high):
         steps += 1
