@@ -1,6 +1,6 @@
 r"""Per-step cost of the robust LQR of [5]: inverse-GP posterior with its v-derivative, plus the bound.
 
-Run: ``python benchmarks/bench_robust.py`` (``--num-train 250 --repeats 20000``), and
+Run: ``python benchmarks/bench_robust.py`` (``--num-train 250 --repeats 5000``), and
 ``python benchmarks/bench_robust.py --errors-in-variables configs/quadrotor_1d.yaml`` for the
 errors-in-variables measurement (about a minute).
 
@@ -11,7 +11,11 @@ hits all alike, BLAS pinned to one thread):
   the authors' arguments (``0, 1 + dmu/dv, sigma, std(dg/dv), 0``, ``p = sqrt(1 - 0.05)``);
 * ``posterior``, ``bound``: the two parts alone;
 * ``trsv``: one ``scipy.linalg.solve_triangular`` of the same size with one right-hand side
-  (numpy itself has no triangular solve), the floor of any exact GP variance query.
+  (numpy itself has no triangular solve), the floor of any exact GP variance query;
+* ``socp_exact``, ``socp_cvxpy``: the SOCP filter's decision at the same N, the forward
+  posterior's ``affine_form(z)`` (a ``ControlAffineGP`` exported and loaded) and
+  ``solve_filter`` with ``method="exact"`` / ``"clarabel"`` (cvxpy + Clarabel), input bounds
+  +-15 deg.
 
 The posterior is built from a random training set with the SE-ARD kernel; its cost does not
 depend on the data.
@@ -32,14 +36,17 @@ from __future__ import annotations
 
 import argparse
 import math
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from scipy.linalg import solve_triangular
 from threadpoolctl import threadpool_limits
 
 from flatgp_torch.control.ratio_bound import ratio_bound
+from flatgp_torch.control.socp import solve_filter
 from flatgp_torch.gp.inverse_posterior import InversePosterior
 
 STATE_DIM = 3
@@ -56,6 +63,20 @@ def make_posterior(num_train: int, rng: np.random.Generator) -> InversePosterior
     targets = np.sin(inputs[:, -1]) + 0.1 * rng.standard_normal(num_train)
     weights = np.linalg.solve(gram, targets)
     return InversePosterior(inputs, weights, factor, lengthscale, 1.0)
+
+
+def make_forward_posterior(num_train: int, rng: np.random.Generator, directory: str):
+    """A ``ControlAffineGP`` on a random training set, exported and loaded (numpy runtime)."""
+    import torch
+
+    from flatgp_torch.gp.export import export_posterior
+    from flatgp_torch.gp.models import ControlAffineGP
+    from flatgp_torch.gp.posterior import load_posterior
+
+    x = rng.uniform(-2.0, 2.0, (num_train, STATE_DIM + 1))
+    y = np.sin(x[:, 0]) + (1.5 + np.cos(x[:, 1])) * x[:, -1] + 0.05 * rng.standard_normal(num_train)
+    model = ControlAffineGP(torch.from_numpy(x), torch.from_numpy(y)).eval()
+    return load_posterior(export_posterior(model, Path(directory) / "forward.safetensors"))
 
 
 def timings(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, np.ndarray]:
@@ -174,7 +195,7 @@ def errors_in_variables(config_path: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-train", type=int, default=250)
-    parser.add_argument("--repeats", type=int, default=20000)
+    parser.add_argument("--repeats", type=int, default=5000)
     parser.add_argument("--errors-in-variables", metavar="CONFIG", default=None)
     args = parser.parse_args()
     if args.errors_in_variables is not None:
@@ -209,20 +230,48 @@ def main() -> None:
         q = query()
         return posterior.predict(q[:STATE_DIM], float(q[-1]))
 
+    with tempfile.TemporaryDirectory() as directory:
+        forward = make_forward_posterior(args.num_train, rng, directory)
+    bound = math.radians(15.0)
+
+    def socp(method: str) -> Callable[[], object]:
+        def decide() -> object:
+            q = query()
+            c, sigma = forward.affine_form(q[:STATE_DIM])
+            return solve_filter(
+                c,
+                sigma,
+                v_des=q[-1],
+                v_nom=c[0],
+                w=q[0],
+                h=q[1],
+                u_min=-bound,
+                u_max=bound,
+                method=method,
+            )
+
+        return decide
+
     fns = {
         "decision": decision,
         "posterior": posterior_only,
         "bound": lambda: bound_of(fixed),
         "trsv": lambda: solve_triangular(factor, rhs, lower=True, check_finite=False),
+        "socp_exact": socp("exact"),
+        "socp_cvxpy": socp("clarabel"),
     }
     with threadpool_limits(limits=1):
         measured = timings(fns, args.repeats)
     floor = float(np.median(measured["trsv"]))
     print(f"N = {args.num_train}, {args.repeats} calls each, BLAS 1 thread")
-    print(f"{'row':<10} {'median us':>10} {'p99 us':>10} {'x trsv':>8}")
+    decision_median = float(np.median(measured["decision"]))
+    print(f"{'row':<10} {'median us':>10} {'p99 us':>10} {'x trsv':>8} {'x decision':>10}")
     for name, values in measured.items():
         median, p99 = np.median(values), np.percentile(values, 99)
-        print(f"{name:<10} {1e6 * median:10.1f} {1e6 * p99:10.1f} {median / floor:8.1f}")
+        print(
+            f"{name:<10} {1e6 * median:10.1f} {1e6 * p99:10.1f} {median / floor:8.1f} "
+            f"{median / decision_median:10.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ so, with :math:`d_x = \partial k_x / \partial v`,
         - \|L^{-1}d_x\|^2, \qquad
     \operatorname{Cov}\Big[g, \frac{\partial g}{\partial v}\Big] = -(L^{-1}k_x)^\top(L^{-1}d_x),
 
-one triangular solve with the two right-hand sides :math:`[k_x, d_x]`. All are latent
+one product of :math:`L^{-1}` (computed once, at construction) with :math:`[k_x, d_x]`. All are latent
 (noise-free) quantities. This module is numpy-only (it never imports torch); the arrays come
 from :func:`flatgp_torch.gp.inverse_model.inverse_posterior_arrays`.
 """
@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dtrtrs
+from scipy.linalg import solve_triangular
 
 FloatArray = NDArray[np.float64]
 
@@ -121,7 +121,11 @@ class InversePosterior:
             raise ValueError("the inverse posterior's arrays must be finite")
         self._scaled_inputs = inputs / lengthscale
         self._weights = weights
-        self._cholesky = np.asfortranarray(cholesky)  # LAPACK's layout: no copy per solve
+        # L^{-1}, once: per query, a product with it is faster than a triangular solve with the
+        # few right-hand sides of one step (BLAS-3 instead of a latency-bound substitution).
+        self._inverse_factor_t = np.ascontiguousarray(
+            solve_triangular(cholesky, np.eye(num_train), lower=True, check_finite=False).T
+        )
         self._inverse_lengthscale = 1.0 / lengthscale
         self._outputscale = float(outputscale)
         self._mean_constant = float(mean_constant)
@@ -165,16 +169,16 @@ class InversePosterior:
         kernel = self._outputscale * np.exp(-0.5 * np.einsum("bnd,bnd->bn", difference, difference))
         derivative = -difference[:, :, -1] * self._inverse_lengthscale[-1] * kernel
         batch = kernel.shape[0]
-        whitened, _ = dtrtrs(self._cholesky, np.concatenate([kernel, derivative]).T, lower=1)
-        white_k, white_d = whitened[:, :batch], whitened[:, batch:]
+        whitened = np.concatenate([kernel, derivative]) @ self._inverse_factor_t
+        white_k, white_d = whitened[:batch], whitened[batch:]
         result = InversePrediction(
             mean=self._mean_constant + kernel @ self._weights,
-            variance=np.maximum(self._outputscale - np.sum(white_k**2, axis=0), 0.0),
+            variance=np.maximum(self._outputscale - np.sum(white_k**2, axis=1), 0.0),
             mean_derivative=derivative @ self._weights,
             derivative_variance=np.maximum(
-                self._derivative_prior - np.sum(white_d**2, axis=0), 0.0
+                self._derivative_prior - np.sum(white_d**2, axis=1), 0.0
             ),
-            covariance=-np.sum(white_k * white_d, axis=0),
+            covariance=-np.sum(white_k * white_d, axis=1),
         )
         if single:
             return InversePrediction(*(field[0] for field in vars(result).values()))
