@@ -87,6 +87,7 @@ DEFAULT_CAP = 100.0
 #: Absolute tolerance on the probability at the returned bound.
 PROBABILITY_TOLERANCE = 1e-12
 _MAX_STEPS = 100
+_AXIS = 1e-150
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 
@@ -99,11 +100,13 @@ def _normal_cdf(x: float) -> float:
 def _owen_sum(h: float, k: float, rho: float) -> float:
     r""":math:`T(h, a_h) + T(k, a_k) + \beta` of Owen's identity, with its limits on the axes."""
     q = math.sqrt(1.0 - rho * rho)
-    if h == 0.0 and k == 0.0:
+    # |x| < _AXIS: on the axis (the limits are continuous; a_h, a_k would overflow).
+    on_h, on_k = abs(h) < _AXIS, abs(k) < _AXIS
+    if on_h and on_k:
         return 0.25 - math.asin(rho) / (2.0 * math.pi)
-    if k == 0.0:
+    if on_k:
         return float(owens_t(h, -rho / q)) + 0.25
-    if h == 0.0:
+    if on_h:
         return float(owens_t(k, -rho / q)) + 0.25
     beta = 0.0 if h * k > 0.0 else 0.5
     return float(owens_t(h, (k - rho * h) / (h * q)) + owens_t(k, (h - rho * k) / (k * q))) + beta

@@ -67,6 +67,28 @@ def test_cdf_equals_the_integral_of_hinkleys_density(case: tuple) -> None:
     assert ratio_cdf(0.0, *case) == pytest.approx(tail, abs=1e-8)
 
 
+@settings(max_examples=examples(50), deadline=None)
+@given(
+    mean_x=st.floats(-3.0, 3.0),
+    mean_y=st.floats(-3.0, 3.0),
+    std_x=st.floats(0.05, 3.0),
+    std_y=st.floats(0.05, 3.0),
+    rho=st.floats(-0.95, 0.95),
+    low=st.floats(-5.0, 5.0),
+    width=st.floats(0.01, 5.0),
+)
+def test_cdf_increments_equal_the_integrated_density(
+    mean_x: float, mean_y: float, std_x: float, std_y: float, rho: float, low: float, width: float
+) -> None:
+    case = (mean_x, mean_y, std_x, std_y, rho)
+    area, _ = integrate.quad(
+        lambda z: ratio_density(z, *case), low, low + width, epsabs=1e-12, limit=200
+    )
+    increment = ratio_cdf(low + width, *case) - ratio_cdf(low, *case)
+    assert increment == pytest.approx(area, abs=1e-8)
+    assert 0.0 <= ratio_cdf(low, *case) <= ratio_cdf(low + width, *case) <= 1.0
+
+
 def test_standard_normals_give_cauchy() -> None:
     for z in POINTS:
         assert ratio_cdf(z, 0.0, 0.0, 1.0, 1.0) == pytest.approx(cauchy.cdf(z), abs=1e-14)
