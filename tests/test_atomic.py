@@ -32,3 +32,19 @@ def test_result_files_get_ordinary_permissions(tmp_path: Path) -> None:
     finally:
         os.umask(mask)
     assert target.stat().st_mode & 0o777 == 0o644
+
+
+def test_writer_that_recreates_the_file_still_gets_ordinary_permissions(tmp_path: Path) -> None:
+    """safetensors' save_file re-creates its target 0600: the final file must still be 0644."""
+    import os
+
+    import numpy as np
+    import safetensors.numpy
+
+    mask = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "posterior.safetensors") as tmp:
+            safetensors.numpy.save_file({"a": np.zeros(3)}, tmp)
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "posterior.safetensors").stat().st_mode & 0o777 == 0o644
