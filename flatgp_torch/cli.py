@@ -4,28 +4,107 @@ Every run has two phases. *Preparation* reads and checks all input -- the config
 overrides, the system and its parameters, the posterior file -- and claims the run directory.
 Any problem there is the user's input: one line on stderr, exit code 2, no traceback, and
 nothing is written (the run directory is claimed last). *Execution* then runs the pipeline;
-its result files are written atomically, so an interrupt (SIGINT, Ctrl-C) leaves complete
-files or none, marks the run ``interrupted`` and exits with 130.
+its result files are written atomically, so an interrupt (SIGINT, Ctrl-C, or SIGTERM) leaves
+complete files or none, marks the run ``interrupted`` and exits with 130 (143 for SIGTERM).
+Any other exception (``MemoryError`` included) marks the run ``failed``, writes its traceback
+to :data:`~flatgp_torch.rundir.ERROR_FILE` in the run directory and is reported in one line
+with exit code 1; ``--debug`` shows the traceback instead. A closed stdout (``train.py ... |
+head -1``) never changes the outcome: further output is dropped.
 
-Exit codes: 0 success, 1 internal error (with traceback), 2 bad input, 130 interrupted.
+Exit codes: 0 success, 1 internal error, 2 bad input, 130 interrupted, 143 terminated.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
-from typing import NoReturn
+from types import FrameType
+from typing import Any, NoReturn, TextIO
 
 from flatgp_torch import config as config_module
-from flatgp_torch.rundir import RunDirectory, RunKind
+from flatgp_torch.rundir import ERROR_FILE, RunDirectory, RunKind
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_INTERRUPTED", "evaluate_main", "train_main"]
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "EXIT_FAILED",
+    "EXIT_INTERRUPTED",
+    "EXIT_TERMINATED",
+    "evaluate_main",
+    "train_main",
+]
 
 EXIT_OK = 0
+EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 128 + signal.SIGTERM
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, delivered to the main thread like Ctrl-C."""
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> NoReturn:
+    raise _Terminated
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into :class:`_Terminated` while the block runs (main thread only)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _PipeSafeStream:
+    """A text stream that stops writing, silently, once its reader has gone (EPIPE)."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+        self.closed_by_reader = False
+
+    def write(self, text: str) -> int:
+        if not self.closed_by_reader:
+            self._guard(lambda: self._stream.write(text))
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.closed_by_reader:
+            self._guard(self._stream.flush)
+
+    def _guard(self, action: Callable[[], object]) -> None:
+        try:
+            action()
+        except BrokenPipeError:
+            self.closed_by_reader = True
+            # Point the descriptor at /dev/null so that the interpreter's final flush is quiet.
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), self._stream.fileno())
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
+@contextmanager
+def _pipe_safe_stdout() -> Iterator[None]:
+    original = sys.stdout
+    sys.stdout = _PipeSafeStream(original)  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        sys.stdout = original
 
 
 class _UsageError(Exception):
@@ -56,6 +135,9 @@ def _common_parser(prog: str, description: str) -> _Parser:
     parser.add_argument(
         "--overwrite", action="store_true", help="replace --out if it holds an earlier run"
     )
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an internal error"
+    )
     return parser
 
 
@@ -64,19 +146,35 @@ def _fail(prog: str, message: object) -> int:
     return EXIT_BAD_INPUT
 
 
-def _execute(prog: str, run: RunDirectory, body: Callable[[], object]) -> int:
+def _execute(prog: str, run: RunDirectory, body: Callable[[], object], debug: bool) -> int:
     """Run ``body`` in the claimed run directory and record how it ended."""
     try:
-        body()
-    except KeyboardInterrupt:
-        run.finish("interrupted")
+        with _sigterm_as_interrupt(), _pipe_safe_stdout():
+            body()
+    except KeyboardInterrupt as interrupt:
+        terminated = isinstance(interrupt, _Terminated)
+        run.finish("interrupted", signal="SIGTERM" if terminated else "SIGINT")
         print(f"{prog}: interrupted; partial run left in {run.path}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except BaseException:
-        run.finish("failed")
-        raise
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
+    except BaseException as error:
+        summary = _one_line(error)
+        run.write_text(ERROR_FILE, traceback.format_exc())
+        run.finish("failed", error=summary)
+        if debug or not isinstance(error, Exception):
+            raise
+        print(
+            f"{prog}: error: internal error: {summary}"
+            f" (traceback in {run.path / ERROR_FILE}; --debug shows it)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     run.finish("complete")
     return EXIT_OK
+
+
+def _one_line(error: BaseException) -> str:
+    message = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {message[0]}" if message else type(error).__name__
 
 
 def _run_directory(
@@ -85,13 +183,16 @@ def _run_directory(
     kind: RunKind,
     command: Sequence[str],
     extra: dict[str, object],
+    inputs: Sequence[Path],
 ) -> RunDirectory:
+    """Claim the run directory; ``inputs`` (the files the run reads) must survive an overwrite."""
     return RunDirectory.create(
         kind=kind,
         config_name=config.output.name,
         runs_root=config.output.runs_root,
         out=args.out,
         overwrite=args.overwrite,
+        inputs=inputs,
         command=command,
         config_yaml=config_module.dump_yaml(config),
         extra={"config_hash": config_module.config_hash(config), **extra},
@@ -99,21 +200,34 @@ def _run_directory(
 
 
 def _prepare_then_execute(
-    prog: str, prepare: Callable[[], tuple[RunDirectory, Callable[[], object]]]
+    prog: str,
+    argv: Sequence[str],
+    prepare: Callable[[], tuple[RunDirectory, Callable[[], object]]],
 ) -> int:
     """Run ``prepare`` (bad input: one line, exit 2), then execute the body it returns.
 
     ``prepare`` reads and checks the input, claims the run directory last and returns it with
-    the pipeline call to run inside it.
+    the pipeline call to run inside it. An unexpected exception while preparing has no run
+    directory to record it in: one line, exit 1 (the traceback with ``--debug``).
     """
+    debug = "--debug" in argv
     try:
-        run, body = prepare()
+        with _sigterm_as_interrupt():
+            run, body = prepare()
     except (_UsageError, ValueError, OSError) as error:
         return _fail(prog, error)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted before the run started; nothing written", file=sys.stderr)
         return EXIT_INTERRUPTED
-    return _execute(prog, run, body)
+    except Exception as error:
+        if debug:
+            raise
+        print(
+            f"{prog}: error: internal error: {_one_line(error)} (--debug shows the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    return _execute(prog, run, body, debug)
 
 
 def _invocation(argv: Sequence[str] | None, script: str) -> tuple[str, list[str]]:
@@ -134,10 +248,11 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         from flatgp_torch.pipelines import train as train_pipeline
 
         setup = train_pipeline.prepare_training(config)
-        run = _run_directory(args, config, "train", [prog, *argv], {})
+        # Call site for the ignored --set keys check (config engineer's function, not merged yet).
+        run = _run_directory(args, config, "train", [prog, *argv], {}, [args.config])
         return run, lambda: train_pipeline.run_training(setup, run)
 
-    return _prepare_then_execute(prog, prepare)
+    return _prepare_then_execute(prog, argv, prepare)
 
 
 def evaluate_main(argv: Sequence[str] | None = None) -> int:
@@ -157,9 +272,17 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         from flatgp_torch.pipelines import evaluate as evaluate_pipeline
 
         setup = evaluate_pipeline.prepare_evaluation(config, args.posterior)
+        for note in setup.notes:
+            print(f"{prog}: {note}", file=sys.stderr)
+        # Call site for the ignored --set keys check (config engineer's function, not merged yet).
         run = _run_directory(
-            args, config, "evaluate", [prog, *argv], {"posterior": str(setup.posterior_path)}
+            args,
+            config,
+            "evaluate",
+            [prog, *argv],
+            {"posterior": str(setup.posterior_path)},
+            [args.config, *setup.input_files],
         )
         return run, lambda: evaluate_pipeline.run_evaluation(setup, run)
 
-    return _prepare_then_execute(prog, prepare)
+    return _prepare_then_execute(prog, argv, prepare)

@@ -1,4 +1,4 @@
-r"""PNG figures for the evaluation report: grouped bar charts and time-series plots.
+r"""PNG figures of the runs: grouped bar charts, time-series plots and GP posterior bands.
 
 The functions take plain arrays and labels (no knowledge of result rows), draw with
 matplotlib's object-oriented API on an Agg canvas (no ``pyplot``, no global backend switch,
@@ -26,7 +26,7 @@ from matplotlib.figure import Figure
 
 from flatgp_torch.atomic import atomic_path
 
-__all__ = ["BarSeries", "Line", "grouped_bar_chart", "line_plot"]
+__all__ = ["BandPanel", "BarSeries", "Line", "band_panels", "grouped_bar_chart", "line_plot"]
 
 _DPI = 100
 
@@ -153,4 +153,43 @@ def line_plot(
         ax.set_title(title)
     ax.legend(fontsize="small", ncol=2)
     ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+@dataclass(frozen=True)
+class BandPanel:
+    r"""One panel of :func:`band_panels`: a GP mean with its :math:`\pm` ``band`` against the truth."""
+
+    title: str
+    t: np.ndarray
+    mean: np.ndarray
+    band: np.ndarray
+    nominal: np.ndarray
+    truth: np.ndarray
+    band_label: str
+
+
+def band_panels(path: Path, panels: Sequence[BandPanel], *, ylabel: str) -> Path:
+    """One panel per entry, stacked: mean +- band (shaded), the nominal model, the truth."""
+    if not panels:
+        raise ValueError("panels: need at least one BandPanel")
+    fig = Figure(figsize=(7.0, 3.0 * len(panels)))
+    for row, panel in enumerate(panels, start=1):
+        ax = fig.add_subplot(len(panels), 1, row)
+        ax.fill_between(
+            panel.t,
+            panel.mean - panel.band,
+            panel.mean + panel.band,
+            color="tab:red",
+            alpha=0.25,
+            label=panel.band_label,
+        )
+        ax.plot(panel.t, panel.mean, "-", color="tab:red", linewidth=0.8, label="GP mean")
+        ax.plot(panel.t, panel.nominal, "--", color="tab:gray", linewidth=0.8, label="nominal")
+        ax.plot(panel.t, panel.truth, "k-", linewidth=0.8, label="truth")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(ylabel)
+        ax.set_title(panel.title)
+        ax.legend(fontsize="small")
+        ax.grid(alpha=0.3)
     return _save(fig, path)

@@ -17,6 +17,8 @@ the per-step decision time statistics (median, mean, std, 99th percentile of the
 condition (7) held on the true plant, and the fraction of steps with the input on a bound.
 All rows and traces are written at the end (``results.json``, ``results.csv``, ``report.md``,
 ``figures/``), each file atomically. BLAS is pinned to one thread while the loop runs.
+Before anything runs, the memory the grid will hold (:mod:`flatgp_torch.pipelines.memory`) is
+compared with the machine's available memory; a grid that cannot fit is refused.
 """
 
 from __future__ import annotations
@@ -34,10 +36,18 @@ from tqdm import tqdm
 
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig
+from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.control.controllers import Controller
 from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.rundir import RunDirectory, latest_run
+from flatgp_torch.pipelines.memory import (
+    available_memory_bytes,
+    diagnostics_bytes,
+    estimate_memory,
+)
+from flatgp_torch.pipelines.provenance import experiment_metadata
+from flatgp_torch.pipelines.run_warnings import evaluation_warnings
+from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
 from flatgp_torch.simulation import Rollout, simulate_batch
 
 __all__ = [
@@ -50,20 +60,24 @@ __all__ = [
     "run_evaluation",
 ]
 
-#: Key of the posterior's user metadata written by the training pipeline.
-EXPERIMENT_METADATA_KEY = "experiment"
-#: File name of the exported posterior in a training run directory.
-POSTERIOR_FILE = "posterior.safetensors"
-
 
 @dataclass(frozen=True)
 class EvaluationSetup:
-    """Checked inputs of an evaluation: components, the posterior and where it came from."""
+    """Checked inputs of an evaluation: components, the posterior and where it came from.
+
+    ``notes`` are lines for the user (e.g. newer training runs skipped as dead or failed);
+    ``input_files`` the files the evaluation reads (kept safe from ``--overwrite``).
+    """
 
     components: Components
     posterior: AffinePosterior
     posterior_path: Path
     training_summary: dict[str, Any]
+    notes: tuple[str, ...] = ()
+
+    @property
+    def input_files(self) -> tuple[Path, ...]:
+        return (self.posterior_path, self.posterior_path.parent / SUMMARY_FILE)
 
 
 @dataclass(frozen=True)
@@ -79,32 +93,37 @@ class RolloutSpec:
     seed: int
 
 
-def experiment_metadata(posterior: AffinePosterior) -> dict[str, Any]:
-    """The training pipeline's block of the posterior's user metadata ({} if absent)."""
-    user = posterior.metadata.get("user")
-    block = user.get(EXPERIMENT_METADATA_KEY) if isinstance(user, dict) else None
-    return block if isinstance(block, dict) else {}
-
-
 def prepare_evaluation(
     config: ExperimentConfig, posterior_path: str | Path | None = None
 ) -> EvaluationSetup:
     """Build the components, load the posterior and check that it belongs to this system.
 
     ``posterior_path`` defaults to the posterior of the latest complete training run of the
-    config (``<runs_root>/<name>/*-train/posterior.safetensors``).
+    config (``<runs_root>/<name>/*-train/posterior.safetensors``, or a run recorded in the
+    config's run index).
 
     Raises:
         ValueError: invalid config, no training run, unreadable or tampered posterior file,
-            or a posterior trained on another system or flat-state dimension.
+            a posterior trained on another system or flat-state dimension, or a grid whose
+            estimated memory exceeds the available memory.
     """
     components = build_components(config)
+    notes: list[str] = []
     if posterior_path is None:
         run = latest_run(
-            config.output.runs_root, config.output.name, kind="train", requires=POSTERIOR_FILE
+            config.output.runs_root,
+            config.output.name,
+            kind="train",
+            requires=POSTERIOR_FILE,
+            skipped=notes,
         )
         posterior_path = run / POSTERIOR_FILE
     path = Path(posterior_path)
+    if path.is_dir():
+        raise ValueError(
+            f"--posterior {str(path)!r} is a directory; pass the file in it,"
+            f" e.g. {str(path / POSTERIOR_FILE)!r}"
+        )
     if not path.is_file():
         raise ValueError(f"posterior file {str(path)!r} does not exist")
     try:
@@ -123,14 +142,49 @@ def prepare_evaluation(
             f"posterior {str(path)!r} has flat-state dimension {posterior.state_dim},"
             f" but system {name!r} has flat order {components.flat_order}"
         )
-    for index in range(len(config.controllers)):
-        components.controller(index, posterior, None)  # validates names and parameters
-    summary_path = path.parent / "summary.json"
+    diagnostics = [  # validates names and parameters; one step measures the diagnostics
+        _first_step_diagnostics(components, index, posterior)
+        for index in range(len(config.controllers))
+    ]
+    _check_memory(config, components, max(diagnostics_bytes(d) for d in diagnostics))
     try:
-        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        summary = json.loads((path.parent / SUMMARY_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         summary = {}
-    return EvaluationSetup(components, posterior, path, summary)
+    return EvaluationSetup(components, posterior, path, summary, tuple(notes))
+
+
+def _first_step_diagnostics(
+    components: Components, index: int, posterior: AffinePosterior
+) -> dict[str, Any]:
+    """The diagnostics of controller ``index`` at ``t = 0`` on the reference's own state."""
+    scenario = components.config.evaluation.scenarios[0]
+    spec = {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": scenario.omegas[0]}
+    reference = reference_from_config(spec, "evaluation.scenarios.0")
+    z_ref, _ = reference.flat(0.0, components.flat_order)
+    _, diagnostics = components.controller(index, posterior, None).compute(0.0, z_ref, reference)
+    return dict(diagnostics)
+
+
+def _check_memory(config: ExperimentConfig, components: Components, step_bytes: int) -> None:
+    """Refuse a grid whose estimated memory exceeds the available memory."""
+    evaluation = config.evaluation
+    sensor_dim = components.sensor().dim if "ekf" in evaluation.state_feedback else 0
+    estimate = estimate_memory(
+        rollouts=sum(1 for _ in rollout_specs(config)),
+        steps=round(evaluation.duration / evaluation.control_dt),
+        batch=BATCH_SIZE,
+        state_dim=components.plant.state_dim,
+        flat_order=components.flat_order,
+        sensor_dim=sensor_dim,
+        step_diagnostics_bytes=step_bytes,
+    )
+    available = available_memory_bytes()
+    if available is not None and estimate.total_bytes > available:
+        raise ValueError(
+            f"evaluation would need {estimate.describe()}, more than the"
+            f" {available / 2**30:.3g} GiB available; shorten evaluation.duration or the grid"
+        )
 
 
 def rollout_specs(config: ExperimentConfig) -> Iterator[RolloutSpec]:
@@ -190,10 +244,11 @@ def _trace(label: str, spec: RolloutSpec, rollout: Rollout) -> report.Trace:
         amplitude=spec.amplitude,
         seed=spec.seed,
         state_feedback=spec.state_feedback,
-        t=rollout.t,
-        y=rollout.z_true[:, 0],
-        y_ref=rollout.z_ref[:, 0],
-        u=rollout.u,
+        # Copies: a view would keep the whole batch's arrays alive until the report is written.
+        t=rollout.t.copy(),
+        y=rollout.z_true[:, 0].copy(),
+        y_ref=rollout.z_ref[:, 0].copy(),
+        u=rollout.u.copy(),
         u_min=u_min,
         u_max=u_max,
     )
@@ -205,13 +260,23 @@ class ControllerBank:
     Each rollout keeps its own controller (its kind, input bounds, held input and solver
     state), so a batched rollout equals a separate :func:`simulation.simulate` call; the plant
     of the whole batch is integrated at once. The simulator adds no saturation of its own:
-    every controller clips its input to its bounds (``Controller.compute``). The per-step diagnostics (including ``solve_time_s``, timed inside each
-    controller's ``compute``) are those of the rollout's own controller.
+    every controller clips its input to its bounds (``Controller.compute``). The per-step
+    diagnostics (including ``solve_time_s``, timed inside each controller's ``compute``) are
+    those of the rollout's own controller. Each controller carries its own CLF (:attr:`clfs`);
+    the simulator checks condition (7) with :attr:`clf`, which exists only while they agree.
     """
 
     def __init__(self, controllers: list[Controller]) -> None:
         self.controllers = controllers
-        self.clf = controllers[0].clf
+        self.clfs = [controller.clf for controller in controllers]
+
+    @property
+    def clf(self) -> ClfDesign:
+        """The CLF of every controller of the bank (a ValueError if they differ)."""
+        first = self.clfs[0]
+        if any(clf is not first for clf in self.clfs):
+            raise ValueError("the controllers of one batch carry different CLFs")
+        return first
 
     def reset(self) -> None:
         for controller in self.controllers:
@@ -303,6 +368,7 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "rollouts": len(specs),
         "rollout_seconds": round(run.timings["rollouts"], 2),
         "training": setup.training_summary,
+        "warnings": evaluation_warnings(config, setup.components, setup.training_summary),
     }
     with run.stage("report"):
         report.write_results(run.path, rows)

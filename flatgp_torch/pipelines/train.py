@@ -19,8 +19,10 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    .. math:: \frac{1}{M} \sum_{i=1}^M \mathbb 1\big[|\mu(z_i, u_i) - v_i| \le
        \beta^{1/2} \sigma(z_i, u_i)\big], \qquad \beta^{1/2} = \text{the SOCP's beta\_half}.
 
-The run directory receives ``dataset.npz``, ``posterior.safetensors``, ``summary.json`` and
-``figures/`` (training data; GP mean with its :math:`\beta^{1/2}\sigma` band on both sets).
+The run directory receives ``dataset.npz``, ``posterior.safetensors``, ``summary.json`` (with
+the :mod:`~flatgp_torch.pipelines.run_warnings` of both checks under ``warnings``, also printed
+to stderr) and ``figures/`` (training data; GP mean with its :math:`\beta^{1/2}\sigma` band on
+both sets).
 """
 
 from __future__ import annotations
@@ -31,19 +33,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.atomic import atomic_path
 from flatgp_torch.config import ExperimentConfig, KernelConfig
 from flatgp_torch.control.controllers import make_controller
 from flatgp_torch.data import TrainingData, collect_training_data, evenly_spaced_indices
-from flatgp_torch.figures import Line, line_plot
+from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.pipelines.evaluate import EXPERIMENT_METADATA_KEY, POSTERIOR_FILE
-from flatgp_torch.rundir import RunDirectory
+from flatgp_torch.pipelines.provenance import experiment_block
+from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
+from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
 from flatgp_torch.simulation import Rollout, simulate
 
 __all__ = [
@@ -263,7 +263,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         )
         data = _subset(full, train_index)
         held_out = _subset(full, held_out_index)
-        data.save(run.file("dataset.npz"))
+        data.save(run.file(DATASET_FILE))
     with run.stage("fit"):
         model, record = _fit(components, data)
     with run.stage("export"):
@@ -272,17 +272,12 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         posterior_path = export_posterior(
             model,
             run.file(POSTERIOR_FILE),
-            metadata={
-                EXPERIMENT_METADATA_KEY: {
-                    "system": {
-                        "name": config.system.name,
-                        "true_params": dataclasses.asdict(components.plant.params),
-                        "nominal_params": dataclasses.asdict(components.nominal.params),
-                    },
-                    "state_dim": components.flat_order,
-                    "config_hash": run.manifest.get("config_hash"),
-                }
-            },
+            metadata=experiment_block(
+                config.system.name,
+                components.plant,
+                components.nominal,
+                run.manifest.get("config_hash"),
+            ),
         )
     with run.stage("validate"), threadpool_limits(limits=1):
         posterior = load_posterior(posterior_path)
@@ -321,10 +316,13 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
             "fit": _fit_summary(record),
             "hyperparameters": _hyperparameters(model),
         }
+        summary["warnings"] = posterior_check_warnings(
+            {name: summary[name] for name in checks}, beta_half
+        )
     with run.stage("figures"):
         _figures(run, full, checks)
     summary["wall_times_s"] = {key: round(value, 3) for key, value in run.timings.items()}
-    run.write_json("summary.json", summary)
+    run.write_json(SUMMARY_FILE, summary)
     _print_summary(run, summary)
     return summary
 
@@ -359,30 +357,19 @@ def _figures(run: RunDirectory, data: TrainingData, checks: dict[str, PosteriorC
         ylabel="flat input v, input u",
         title="Training run: estimated targets, true flat input and applied input",
     )
-    fig = Figure(figsize=(7.0, 3.0 * len(checks)))
-    FigureCanvasAgg(fig)
-    for row, (name, check) in enumerate(checks.items(), start=1):
-        ax = fig.add_subplot(len(checks), 1, row)
-        band = check.beta_half * check.sigma
-        ax.fill_between(
-            check.t,
-            check.mean - band,
-            check.mean + band,
-            color="tab:red",
-            alpha=0.25,
-            label=f"mean +- {check.beta_half:g} sigma",
+    panels = [
+        BandPanel(
+            title=f"GP posterior: {_CHECK_TITLES[name]}",
+            t=check.t,
+            mean=check.mean,
+            band=check.beta_half * check.sigma,
+            nominal=check.nominal,
+            truth=check.v_true,
+            band_label=f"mean +- {check.beta_half:g} sigma",
         )
-        ax.plot(check.t, check.mean, "-", color="tab:red", linewidth=0.8, label="GP mean")
-        ax.plot(check.t, check.nominal, "--", color="tab:gray", linewidth=0.8, label="nominal")
-        ax.plot(check.t, check.v_true, "k-", linewidth=0.8, label="psi(z, u) true")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("flat input v")
-        ax.set_title(f"GP posterior: {_CHECK_TITLES[name]}")
-        ax.legend(fontsize="small")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(run.file("figures/gp_fit.png")) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
+        for name, check in checks.items()
+    ]
+    band_panels(run.file("figures/gp_fit.png"), panels, ylabel="flat input v, truth psi(z, u)")
 
 
 def _print_summary(run: RunDirectory, summary: dict[str, Any]) -> None:
@@ -399,3 +386,5 @@ def _print_summary(run: RunDirectory, summary: dict[str, Any]) -> None:
     times = ", ".join(f"{k} {v:.1f}s" for k, v in summary["wall_times_s"].items())
     print(f"  wall times             {times}")
     print(f"  posterior              {run.path / POSTERIOR_FILE}")
+    for warning in summary["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)

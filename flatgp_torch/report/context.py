@@ -1,4 +1,4 @@
-r"""The report's opening sections: the run's metadata and the learned model's bound coverage.
+r"""The report's opening sections: warnings, the run's metadata and the model's bound coverage.
 
 The coverage section compares the measured fraction of held-out points with
 :math:`|\mu(x) - \psi(x)| \le \beta^{1/2}\sigma(x)` to the fraction a calibrated Gaussian
@@ -16,7 +16,22 @@ from collections.abc import Mapping, Sequence
 
 from flatgp_torch.report.markdown import cell_text, table
 
-__all__ = ["context_section", "training_section"]
+__all__ = ["calibrated_coverage", "context_section", "training_section", "warnings_section"]
+
+#: Context keys with a section of their own.
+_OWN_SECTIONS = ("training", "warnings")
+
+
+def calibrated_coverage(beta_half: float) -> float:
+    r"""The fraction :math:`\operatorname{erf}(\beta^{1/2}/\sqrt 2)` a calibrated posterior gives."""
+    return math.erf(beta_half / math.sqrt(2.0))
+
+
+def warnings_section(warnings: Sequence[str]) -> list[str]:
+    """``## Warnings``: one bullet per warning (nothing when there are none)."""
+    if not warnings:
+        return []
+    return ["## Warnings", "", *(f"- {warning}" for warning in warnings), ""]
 
 
 def _flatten(mapping: Mapping[str, object], prefix: str = "") -> list[tuple[str, object]]:
@@ -46,18 +61,21 @@ def _records_table(records: Sequence[Mapping[str, object]]) -> list[str]:
 def context_section(context: Mapping[str, object]) -> list[str]:
     """``## Run``: scalar items in one table, then one table per mapping or list of records.
 
-    ``context["training"]`` is left to :func:`training_section`.
+    ``context["training"]`` is left to :func:`training_section`, ``context["warnings"]`` to
+    :func:`warnings_section`.
     """
     lines = ["## Run", ""]
     scalars = [
         (key, value)
         for key, value in context.items()
-        if key != "training" and not isinstance(value, Mapping) and not _is_record_list(value)
+        if key not in _OWN_SECTIONS
+        and not isinstance(value, Mapping)
+        and not _is_record_list(value)
     ]
     if scalars:
         lines += table(["item", "value"], [[str(k), cell_text(v)] for k, v in scalars])
     for key, value in context.items():
-        if key == "training":
+        if key in _OWN_SECTIONS:
             continue
         if isinstance(value, Mapping) and value:
             lines += [
@@ -84,7 +102,7 @@ def training_section(training: Mapping[str, object]) -> list[str]:
                 "|mu - psi| <= beta^(1/2) sigma"
             )
     if isinstance(beta_half, (int, float)):
-        expected = math.erf(beta_half / math.sqrt(2.0))
+        expected = calibrated_coverage(beta_half)
         lines.append(
             f"- a calibrated Gaussian posterior would give {100 * expected:.1f}% for beta^(1/2) = {beta_half:g}"
         )

@@ -23,7 +23,7 @@ import numpy as np
 from flatgp_torch.atomic import atomic_write_text
 from flatgp_torch.figures import BarSeries, Line, grouped_bar_chart, line_plot
 from flatgp_torch.report.claims import Claim, claims
-from flatgp_torch.report.context import context_section, training_section
+from flatgp_torch.report.context import context_section, training_section, warnings_section
 from flatgp_torch.report.labels import (
     bounds_sort_key,
     bounds_text,
@@ -353,7 +353,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     (time per step, log axis, std whiskers), the paper's claims restated as measured numbers,
     the guarantee checks, and tracking / input plots of ``traces`` (lowest seed per controller
     and scenario). ``context`` (run metadata; ``context["training"]`` a training summary with
-    held-out bound coverage) is rendered as far as it goes. Every file is written atomically,
+    held-out bound coverage; ``context["warnings"]`` lines shown first) is rendered as far as it goes. Every file is written atomically,
     the figures before the report.
     """
     clean = validate_rows(rows)
@@ -373,6 +373,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
         "Differentially Flat Systems using Gaussian Processes* (CDC 2021), rebuilt from this "
         "run's `results.json`. Tracking error: the run's mean of |y - y_ref| on the true plant.",
         "",
+        *warnings_section(list(context.get("warnings", ()))),
         *context_section(context),
     ]
     training = context.get("training")
