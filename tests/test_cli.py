@@ -6,7 +6,6 @@ runs untouched). An interrupted run must leave no half-written file and exit wit
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import signal
@@ -19,47 +18,14 @@ import pytest
 
 from flatgp_torch.cli import evaluate_main, train_main
 from flatgp_torch.rundir import RunDirectoryError, latest_run, read_manifest
-
-REPO = Path(__file__).resolve().parents[1]
-QUICK = REPO / "configs" / "quick.yaml"
-
-#: A training run of a few seconds: 1 s of data, 30 points, 5 optimiser steps.
-TINY_TRAINING = [
-    "--set", "training.duration=1.0",
-    "--set", "training.num_points=30",
-    "--set", "gp.iterations=5",
-    "--set", "gp.restarts=1",
-]  # fmt: skip
-#: An evaluation of a fraction of a second: one controller, one scenario.
-TINY_EVALUATION = [
-    "--set", "controllers=[{name: nominal_lqr}]",
-    "--set", "evaluation.scenarios=[{kind: t_sin, amplitude: 0.2, omegas: [0.5]}]",
-    "--set", "evaluation.input_bounds=[null]",
-    "--set", "evaluation.duration=0.5",
-    "--set", "evaluation.state_feedback=[ekf]",
-]  # fmt: skip
-
-
-def snapshot(root: Path) -> dict[str, str]:
-    """Relative path -> SHA-256 of every file under ``root``."""
-    if not root.exists():
-        return {}
-    return {
-        str(path.relative_to(root)): hashlib.sha256(path.read_bytes()).hexdigest()
-        for path in sorted(root.rglob("*"))
-        if path.is_file()
-    }
-
-
-def assert_one_line_error(capsys: pytest.CaptureFixture[str], code: int, *fragments: str) -> str:
-    captured = capsys.readouterr()
-    assert code == 2
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1, captured.err
-    assert "Traceback" not in captured.err
-    for fragment in fragments:
-        assert fragment in lines[0]
-    return lines[0]
+from tests.helpers.cli_runs import (
+    QUICK,
+    REPO,
+    TINY_EVALUATION,
+    TINY_TRAINING,
+    assert_one_line_error,
+    snapshot,
+)
 
 
 @pytest.fixture(scope="module")
