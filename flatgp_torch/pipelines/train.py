@@ -2,7 +2,7 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
 
 1. The nominal model's feedback-linearising LQR tracks the training reference on the TRUE
    plant with noisy sensors; the EKF (and smoother) estimate :math:`(\hat z, \hat v)`
-   (:func:`flatgp_torch.data.collect_training_data`).
+   (:func:`flatgp_torch.pipelines.collect.collect_training_data`).
 2. The last ``training.num_held_out`` samples, a contiguous block at the end of the run, are
    held out; ``training.num_points`` evenly spaced samples of the run before them train the GP.
 3. :func:`flatgp_torch.fit_gp` maximises the exact marginal likelihood of a
@@ -37,9 +37,10 @@ from threadpoolctl import threadpool_limits
 
 from flatgp_torch.config import ExperimentConfig, KernelConfig
 from flatgp_torch.control.controllers import make_controller
-from flatgp_torch.data import TrainingData, collect_training_data, evenly_spaced_indices
+from flatgp_torch.data import TrainingData, evenly_spaced_indices
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.posterior import load_posterior
+from flatgp_torch.pipelines.collect import collect_training_data
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.provenance import experiment_block
 from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
@@ -243,20 +244,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
     training = config.training
     with run.stage("collect"):
         full = collect_training_data(
-            components.plant,
-            components.nominal,
-            reference_from_config(training.reference, "training.reference"),
-            components.sensor(),
-            Q=np.diag(config.lqr.Q),
-            R=config.lqr.R,
-            control_dt=training.control_dt,
-            sim_dt=training.sim_dt,
-            process_noise=config.ekf.process_noise,
-            duration=training.duration,
-            seed=training.seed,
-            smooth=config.ekf.smooth,
-            nominal_input=config.ekf.nominal_input,
-            metadata={"config_hash": run.manifest.get("config_hash")},
+            components, metadata={"config_hash": run.manifest.get("config_hash")}
         )
         train_index, held_out_index = split_indices(
             full.num_points, training.num_points, training.num_held_out
