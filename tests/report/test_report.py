@@ -229,3 +229,14 @@ def test_bounds_never_active_are_stated_next_to_panel_b(tmp_path: Path) -> None:
     # The note sits with its table: after the interval note, before the panel's figure.
     note = bounded.index("Bounds never active")
     assert bounded.index("Cells: mean over seeds") < note < bounded.index("![Figure 2 (b)]")
+
+
+def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> None:
+    rows = synthetic_rows("true")
+    warned = ["GP worse than the nominal model on held_out: RMSE 2.06 vs nominal 0.17"]
+    text = report.write_report(tmp_path / "a", rows, [], {"warnings": warned}).read_text()
+    assert f"## Warnings\n\n- {warned[0]}\n" in text
+    assert text.index("## Warnings") < text.index("## Run")
+    assert "| warnings |" not in text  # not repeated as a context item
+    plain = report.write_report(tmp_path / "b", rows, [], {"warnings": []}).read_text()
+    assert "## Warnings" not in plain
