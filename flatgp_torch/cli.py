@@ -155,7 +155,7 @@ def _execute(prog: str, run: RunDirectory, body: Callable[[], object], debug: bo
         terminated = isinstance(interrupt, _Terminated)
         run.finish("interrupted", signal="SIGTERM" if terminated else "SIGINT")
         print(f"{prog}: interrupted; partial run left in {run.path}", file=sys.stderr)
-        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
+        return _interrupt_exit_code(interrupt)
     except BaseException as error:
         summary = _one_line(error)
         run.write_text(ERROR_FILE, traceback.format_exc())
@@ -170,6 +170,10 @@ def _execute(prog: str, run: RunDirectory, body: Callable[[], object], debug: bo
         return EXIT_FAILED
     run.finish("complete")
     return EXIT_OK
+
+
+def _interrupt_exit_code(interrupt: KeyboardInterrupt) -> int:
+    return EXIT_TERMINATED if isinstance(interrupt, _Terminated) else EXIT_INTERRUPTED
 
 
 def _one_line(error: BaseException) -> str:
@@ -216,9 +220,9 @@ def _prepare_then_execute(
             run, body = prepare()
     except (_UsageError, ValueError, OSError) as error:
         return _fail(prog, error)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:
         print(f"{prog}: interrupted before the run started; nothing written", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupt_exit_code(interrupt)
     except Exception as error:
         if debug:
             raise

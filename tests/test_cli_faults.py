@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -177,3 +178,34 @@ def test_a_closed_stdout_never_changes_the_outcome(tmp_path: Path) -> None:
     assert process.returncode == 0, stderr
     assert "Traceback" not in stderr and "BrokenPipe" not in stderr
     assert read_manifest(out)["status"] == "complete"
+
+
+def test_evaluate_config_skips_newer_failed_and_dead_runs_and_says_so(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    gone = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    parent = tmp_path / "runs" / "quick"
+    manifest = read_manifest(trained)
+    for name, status, extra in (
+        ("a-train", "complete", {}),
+        ("b-train", "failed", {}),
+        ("c-train", "running", {"pid": int(gone.stdout)}),
+    ):
+        shutil.copytree(trained, parent / name)
+        started = f"{manifest['started']}{name[0]}"  # b and c are newer than a
+        updated = {**manifest, "status": status, "started": started, **extra}
+        (parent / name / "run.json").write_text(json.dumps(updated))
+    argv = [str(QUICK), "--set", f"output.runs_root={tmp_path / 'runs'}", *TINY_EVALUATION]
+    assert evaluate_main(argv) == 0
+    err = capsys.readouterr().err
+    assert f"skipped train run {str(parent / 'b-train')!r}: failed" in err
+    assert f"skipped train run {str(parent / 'c-train')!r}: dead" in err
+    (evaluation,) = [p for p in parent.iterdir() if p.name.endswith("-evaluate")]
+    assert read_manifest(evaluation)["posterior"] == str(
+        parent / "a-train" / "posterior.safetensors"
+    )

@@ -5,6 +5,12 @@
 * :mod:`flatgp_torch.pipelines.evaluate` -- every controller x scenario x input bounds x seed
   x state feedback on the true plant -> results and report (numpy only).
 
+Their parts, numpy only: :mod:`~flatgp_torch.pipelines.components` (config -> runtime objects),
+:mod:`~flatgp_torch.pipelines.collect` (the training experiment),
+:mod:`~flatgp_torch.pipelines.provenance` (what the posterior file records about its
+experiment), :mod:`~flatgp_torch.pipelines.memory` (the evaluation's memory estimate) and
+:mod:`~flatgp_torch.pipelines.run_warnings` (warnings recorded in the summary and the report).
+
 Each offers ``prepare_*`` (check all input, raise ``ValueError`` with one line, write nothing)
 and ``run_*`` (execute inside a claimed :class:`~flatgp_torch.rundir.RunDirectory`). The
 submodules are imported on first use, so that importing this package never imports torch.
