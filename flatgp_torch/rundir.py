@@ -262,9 +262,9 @@ class RunDirectory:
             path, lock = cls._claim_fresh(parent, kind)
         else:
             path = Path(out)
+            if path.resolve().parent != parent.resolve():  # first: a refused claim leaves
+                _record_in_index(parent, path)  # only an entry that lookups skip
             lock = cls._claim(path, overwrite=overwrite, inputs=inputs)
-            if path.resolve().parent != parent.resolve():
-                _record_in_index(parent, path)
         manifest = {
             "schema": 1,
             "kind": kind,
@@ -311,6 +311,9 @@ class RunDirectory:
     def _claim(path: Path, *, overwrite: bool, inputs: Iterable[str | os.PathLike[str]]) -> IO[str]:
         if path.exists() and not path.is_dir():
             raise RunDirectoryError(f"output path {str(path)!r} exists and is not a directory")
+        if path.is_dir() and not (path / LOCK_FILE).exists() and _entries(path):
+            # Not a run of ours (yet): refuse what can be refused before writing a lock into it.
+            _check_overwrite(path, overwrite=overwrite, inputs=inputs)
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as error:
@@ -319,8 +322,8 @@ class RunDirectory:
             ) from None
         lock = _take_lock(path)
         try:
-            held = [entry for entry in path.iterdir() if entry.name != LOCK_FILE]
-            if held:
+            held = _entries(path)
+            if held:  # checked again: the directory may have changed before the lock was ours
                 _check_overwrite(path, overwrite=overwrite, inputs=inputs)
                 for entry in held:
                     if entry.is_dir() and not entry.is_symlink():
@@ -383,6 +386,11 @@ class RunDirectory:
 
     def _write_manifest(self) -> None:
         self.write_json(RUN_MANIFEST, self.manifest)
+
+
+def _entries(path: Path) -> list[Path]:
+    """What ``path`` holds besides its lock file."""
+    return [entry for entry in path.iterdir() if entry.name != LOCK_FILE]
 
 
 def _take_lock(path: Path) -> IO[str]:

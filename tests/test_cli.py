@@ -167,6 +167,7 @@ def test_overwrite_never_deletes_a_directory_that_is_not_a_run(
     (tmp_path / "precious.txt").write_text("keep me")
     argv = [str(QUICK), "--posterior", str(posterior), "--out", str(tmp_path), "--overwrite"]
     assert_one_line_error(capsys, evaluate_main([*argv, *TINY_EVALUATION]), "no run.json")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["precious.txt"]  # not even a lock
     assert (tmp_path / "precious.txt").read_text() == "keep me"
 
 
