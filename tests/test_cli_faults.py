@@ -209,3 +209,25 @@ def test_evaluate_config_skips_newer_failed_and_dead_runs_and_says_so(
     assert read_manifest(evaluation)["posterior"] == str(
         parent / "a-train" / "posterior.safetensors"
     )
+
+
+def test_overwrite_of_a_directory_a_live_run_holds_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    slow = ["--set", "gp.iterations=100000", "--set", "gp.restarts=1"]
+    first = _train_process(out, *slow, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while (read_manifest(out) or {}).get("pid") != first.pid:
+        assert first.poll() is None
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    second = _train_process(
+        out, *TINY_TRAINING, "--overwrite", stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    _, stderr = second.communicate(timeout=120)
+    assert second.returncode == 2
+    assert len(stderr.strip().splitlines()) == 1 and "held by another live run" in stderr
+    assert f"pid {first.pid}" in stderr
+    assert read_manifest(out)["pid"] == first.pid and read_manifest(out)["status"] == "running"
+    first.send_signal(signal.SIGTERM)
+    first.communicate(timeout=60)
+    assert read_manifest(out)["status"] == "interrupted"
