@@ -149,7 +149,7 @@ def _fail(prog: str, message: object) -> int:
 def _execute(prog: str, run: RunDirectory, body: Callable[[], object], debug: bool) -> int:
     """Run ``body`` in the claimed run directory and record how it ended."""
     try:
-        with _sigterm_as_interrupt(), _pipe_safe_stdout():
+        with _pipe_safe_stdout():
             body()
     except KeyboardInterrupt as interrupt:
         terminated = isinstance(interrupt, _Terminated)
@@ -214,10 +214,15 @@ def _prepare_then_execute(
     the pipeline call to run inside it. An unexpected exception while preparing has no run
     directory to record it in: one line, exit 1 (the traceback with ``--debug``).
     """
-    debug = "--debug" in argv
+    with _sigterm_as_interrupt():  # one handler from the first check to the last file
+        return _prepare_then_execute_handled(prog, "--debug" in argv, prepare)
+
+
+def _prepare_then_execute_handled(
+    prog: str, debug: bool, prepare: Callable[[], tuple[RunDirectory, Callable[[], object]]]
+) -> int:
     try:
-        with _sigterm_as_interrupt():
-            run, body = prepare()
+        run, body = prepare()
     except (_UsageError, ValueError, OSError) as error:
         return _fail(prog, error)
     except KeyboardInterrupt as interrupt:
