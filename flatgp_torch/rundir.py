@@ -56,6 +56,7 @@ __all__ = [
     "RunDirectory",
     "RunDirectoryError",
     "RunKind",
+    "config_runs_dir",
     "git_revision",
     "latest_run",
     "read_manifest",
