@@ -321,3 +321,5 @@ def test_a_local_ray_runtime_gives_the_rows_of_one_local_worker() -> None:
     with pytest.raises(TaskFailed) as caught:
         run_tasks(partial(fail_on, 2), [0, 1, 2, 3], workers=2, backend="ray", progress=False)
     assert caught.value.index == 2 and "in fail_on" in caught.value.traceback_text
+    with pytest.raises(WorkerLost, match="killed by the OS"):
+        run_tasks(partial(kill_self_on, 1), [0, 1, 2, 3], workers=2, backend="ray", progress=False)

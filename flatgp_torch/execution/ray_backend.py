@@ -94,7 +94,11 @@ def run_ray(
                 if isinstance(error.cause, TaskFailed):
                     raise error.cause from None
                 raise
-            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as error:
+            except (
+                ray.exceptions.WorkerCrashedError,
+                ray.exceptions.NodeDiedError,
+                ray.exceptions.OutOfMemoryError,
+            ) as error:
                 lost = unfinished_tasks(chunks, results)
                 raise WorkerLost(lost, type(error).__name__) from None
             progress.advance(len(chunks[index][1]))
