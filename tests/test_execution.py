@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 from flatgp_torch.control.clf import lqr_clf
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.estimation import FlatStateEKF
-from flatgp_torch.execution import TaskFailed, WorkerLost, run_tasks
+from flatgp_torch.execution import ProcessPool, TaskFailed, WorkerLost, run_tasks
 from flatgp_torch.execution.chunks import chunk_tasks
 from flatgp_torch.execution.pinning import SINGLE_THREAD_ENV
 from flatgp_torch.execution.progress import Progress
@@ -91,6 +91,11 @@ def kill_self_on(bad: int, task: int) -> int:
         os.kill(os.getpid(), signal.SIGKILL)
     time.sleep(0.05)
     return task
+
+
+def worker_pid(task: int) -> tuple[int, int]:
+    time.sleep(0.05)
+    return task, os.getpid()
 
 
 def thread_settings(task: int) -> tuple[list[int], dict[str, str | None]]:
@@ -229,6 +234,25 @@ def test_interrupt_cancels_the_run_and_leaves_no_worker_behind(
         time.sleep(0.05)
     assert not any(_alive(pid) for pid in workers)
     assert len(list(pids.iterdir())) == 2  # the pending tasks never started
+
+
+def test_a_pool_serves_several_calls_and_closes_after_a_failure() -> None:
+    with ProcessPool(2) as pool:
+        pool.start()
+        first = run_tasks(worker_pid, list(range(6)), pool=pool, chunksize=1, progress=False)
+        again = run_tasks(linear_algebra, [3, 4], pool=pool, chunksize=1, progress=False)
+        second = run_tasks(worker_pid, list(range(6)), pool=pool, chunksize=1, progress=False)
+        assert [task for task, _ in first] == list(range(6))
+        pids = {pid for _, pid in first}
+        assert pids == {pid for _, pid in second} and os.getpid() not in pids
+        for left, right in zip(again, _serial(linear_algebra, [3, 4]), strict=True):
+            for key in left:
+                _assert_bitwise(left[key], right[key])
+        with pytest.raises(TaskFailed):
+            run_tasks(partial(fail_on, 1), [0, 1, 2], pool=pool, chunksize=1, progress=False)
+        assert not any(_alive(pid) for pid in pids)
+        with pytest.raises(RuntimeError, match="this ProcessPool is closed"):
+            run_tasks(abs, [1, 2], pool=pool, progress=False)
 
 
 @settings(max_examples=examples(200), deadline=None)

@@ -35,7 +35,7 @@ from typing import Literal, TextIO, TypeVar
 from threadpoolctl import threadpool_limits
 
 from flatgp_torch.execution.chunks import chunk_tasks, run_chunk
-from flatgp_torch.execution.local import run_local
+from flatgp_torch.execution.local import ProcessPool
 from flatgp_torch.execution.progress import Progress
 from flatgp_torch.execution.ray_backend import run_ray
 
@@ -94,6 +94,7 @@ def run_tasks(
     label: str = "tasks",
     stream: TextIO | None = None,
     chunksize: int | None = None,
+    pool: ProcessPool | None = None,
 ) -> list[Result]:
     """``[fn(task) for task in tasks]``, run on ``workers`` processes of ``backend``.
 
@@ -109,6 +110,8 @@ def run_tasks(
         stream: where progress goes; default ``sys.stderr``.
         chunksize: tasks per worker round trip; default from
             :func:`~flatgp_torch.execution.chunks.chunk_tasks`.
+        pool: run on these already started local workers (``workers`` is then ignored);
+            default a pool of ``workers`` processes for this call alone.
 
     Returns:
         The results, ``results[i] = fn(tasks[i])``.
@@ -127,17 +130,20 @@ def run_tasks(
             with _sigterm_as_exception():
                 results = run_ray(fn, tasks, requested, reporter, ray_address, chunksize)
             return _flatten(results)
-        count = requested or usable_cores()
+        count = pool.workers if pool is not None else requested or usable_cores()
         chunks = chunk_tasks(tasks, count, chunksize)
-        if count == 1 or len(chunks) <= 1:
+        if pool is None and (count == 1 or len(chunks) <= 1):
             with threadpool_limits(limits=1):
                 results = []
                 for chunk in chunks:
                     results.append(run_chunk(fn, chunk))
                     reporter.advance(len(chunk[1]))
-        else:
+        elif pool is not None:
             with _sigterm_as_exception():
-                results = run_local(fn, chunks, count, reporter)
+                results = pool.run(fn, chunks, reporter)
+        else:
+            with _sigterm_as_exception(), ProcessPool(min(count, len(chunks))) as own:
+                results = own.run(fn, chunks, reporter)
     return _flatten(results)
 
 
