@@ -7,12 +7,17 @@ control/sensor/EKF at 100 Hz, RK4 at 1 kHz, position measured with noise std 1e-
 
 Timed (median over ``--repeats``, each a whole ``run_tasks`` call, pool start included):
 
-* ``workers=1`` (in-process, no pool) and ``workers=2`` on the local process pool; the
-  speed-up is their ratio;
+* ``workers=1`` (in-process, no pool) and ``workers=2`` on the local process pool, once
+  with a pool started by the call (a cold start: two fresh interpreters importing the
+  simulation stack) and once on a :class:`~flatgp_torch.execution.ProcessPool` started
+  beforehand (what a pipeline that opens one pool per run pays per call); the speed-up is
+  the ratio to ``workers=1``;
 * ``backend="ray"`` with 2 workers, once starting and stopping a local Ray runtime inside the
   call (what a one-off run pays) and once on a runtime started beforehand (what each call
   pays on a running cluster); the overhead is relative to the local pool;
-* the pool's fixed cost: the same calls on ``--rollouts`` trivial tasks.
+* the pool's fixed cost: the same calls on ``--rollouts`` trivial tasks;
+* the CPU time of the rollouts themselves, measured inside each task: when other jobs share
+  the cores, the wall times stretch and this is what stays comparable.
 
 Every run's rollouts are checked equal bit for bit to the serial ones. The machine is shared,
 so the load average before and after is printed with the numbers. Run:
@@ -33,7 +38,7 @@ import numpy as np
 from flatgp_torch.control.clf import lqr_clf
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.estimation import FlatStateEKF
-from flatgp_torch.execution import run_tasks, usable_cores
+from flatgp_torch.execution import ProcessPool, run_tasks, usable_cores
 from flatgp_torch.references import make_reference
 from flatgp_torch.sensors import make_sensor
 from flatgp_torch.simulation import Rollout, simulate
@@ -66,6 +71,13 @@ def paper_rollout(seed: int) -> Rollout:
     )
 
 
+def timed_rollout(seed: int) -> tuple[Rollout, float]:
+    """:func:`paper_rollout` and the CPU time it took in its process."""
+    start = time.process_time()
+    rollout = paper_rollout(seed)
+    return rollout, time.process_time() - start
+
+
 def _fingerprint(rollout: Rollout) -> bytes:
     arrays = [rollout.x, rollout.u, rollout.z_hat, rollout.measurements, rollout.clf_condition]
     arrays += [
@@ -94,49 +106,51 @@ def main() -> None:
     seeds = list(range(args.rollouts))
     print(f"usable cores: {usable_cores()}, load average before: {os.getloadavg()}")
 
-    def grid(**kwargs: Any) -> Callable[[], list[Rollout]]:
-        return lambda: run_tasks(paper_rollout, seeds, progress=False, **kwargs)
+    def grid(**kwargs: Any) -> Callable[[], list[tuple[Rollout, float]]]:
+        return lambda: run_tasks(timed_rollout, seeds, progress=False, **kwargs)
 
     def trivial(**kwargs: Any) -> Callable[[], list[int]]:
         return lambda: run_tasks(abs, seeds, progress=False, **kwargs)
 
     serial_s, serial = _median_seconds(grid(workers=1), args.repeats)
-    expected = [_fingerprint(r) for r in serial]
-    timings = {"local, 1 worker": serial_s}
-    runs = {"local, 2 workers": grid(workers=2)}
-    fixed = {"local, 2 workers": trivial(workers=2)}
-    ray = None
+    expected = [_fingerprint(r) for r, _ in serial]
+    timings, fixed_s = {"local, 1 worker": serial_s}, {}
+    cpu_s = {"local, 1 worker": sum(cpu for _, cpu in serial)}
+
+    def measure(name: str, **kwargs: Any) -> None:
+        fixed_s[name] = _median_seconds(trivial(**kwargs), args.repeats)[0]
+        timings[name], rollouts = _median_seconds(grid(**kwargs), args.repeats)
+        assert [_fingerprint(r) for r, _ in rollouts] == expected, f"{name}: rows differ"
+        cpu_s[name] = sum(cpu for _, cpu in rollouts)
+
+    measure("local, 2 workers, pool started in the call", workers=2)
+    with ProcessPool(2) as pool:
+        measure("local, 2 workers, pool already running", pool=pool.start())
     if not args.no_ray:
         import ray
 
-        runs["ray, 2 workers, runtime started in the call"] = grid(workers=2, backend="ray")
-        fixed["ray, 2 workers, runtime started in the call"] = trivial(workers=2, backend="ray")
-    for name, run in runs.items():
-        seconds, rollouts = _median_seconds(run, args.repeats)
-        assert [_fingerprint(r) for r in rollouts] == expected, f"{name}: rows differ"
-        timings[name] = seconds
-    if ray is not None:
+        measure("ray, 2 workers, runtime started in the call", workers=2, backend="ray")
         ray.init(num_cpus=2, include_dashboard=False, configure_logging=False)
-        name = "ray, 2 workers, runtime already running"
-        fixed[name] = trivial(workers=2, backend="ray")
-        seconds, rollouts = _median_seconds(grid(workers=2, backend="ray"), args.repeats)
-        assert [_fingerprint(r) for r in rollouts] == expected, f"{name}: rows differ"
-        timings[name] = seconds
-    fixed_s = {name: _median_seconds(run, args.repeats)[0] for name, run in fixed.items()}
-    if ray is not None:
+        measure("ray, 2 workers, runtime already running", workers=2, backend="ray")
         ray.shutdown()
 
     print(f"\n{args.rollouts} rollouts of {DURATION:g} s, median of {args.repeats} runs")
-    print(f"{'run':48s} {'wall [s]':>9s} {'speed-up':>9s} {'fixed cost [s]':>15s}")
+    print("(task CPU: the rollouts' CPU time summed over tasks, last run; on a contended machine")
+    print(" wall >> task CPU / workers, and the wall speed-up says little about the backend)")
+    header = f"{'run':46s} {'wall [s]':>9s} {'speed-up':>9s} {'fixed cost [s]':>15s}"
+    print(f"{header} {'task CPU [s]':>13s}")
     for name, seconds in timings.items():
         cost = f"{fixed_s[name]:15.2f}" if name in fixed_s else f"{'-':>15s}"
-        print(f"{name:48s} {seconds:9.2f} {serial_s / seconds:9.2f}x {cost}")
-    local = timings["local, 2 workers"]
-    for name, seconds in timings.items():
-        if name.startswith("ray"):
+        print(f"{name:46s} {seconds:9.2f} {serial_s / seconds:8.2f}x {cost} {cpu_s[name]:13.2f}")
+    for kind in ("started in the call", "already running"):
+        local, remote = (
+            timings[f"local, 2 workers, pool {kind}"],
+            timings.get(f"ray, 2 workers, runtime {kind}"),
+        )
+        if remote is not None:
             print(
-                f"overhead of {name} over the local pool: {seconds - local:+.2f} s "
-                f"({100 * (seconds / local - 1):+.0f}%)"
+                f"Ray overhead over local processes, {kind}: {remote - local:+.2f} s "
+                f"({100 * (remote / local - 1):+.0f}%)"
             )
     print(f"all runs equal the serial rollouts bit for bit; load average after: {os.getloadavg()}")
 
