@@ -17,7 +17,8 @@ Timed (median over ``--repeats``, each a whole ``run_tasks`` call, pool start in
   pays on a running cluster); the overhead is relative to the local pool;
 * the pool's fixed cost: the same calls on ``--rollouts`` trivial tasks;
 * the CPU time of the rollouts themselves, measured inside each task: when other jobs share
-  the cores, the wall times stretch and this is what stays comparable.
+  the cores, the wall times stretch and this is what stays comparable. From it, the speed-up
+  two free cores would give: serial task CPU / (parallel task CPU / 2 + fixed cost).
 
 Every run's rollouts are checked equal bit for bit to the serial ones. The machine is shared,
 so the load average before and after is printed with the numbers. Run:
@@ -142,6 +143,11 @@ def main() -> None:
     for name, seconds in timings.items():
         cost = f"{fixed_s[name]:15.2f}" if name in fixed_s else f"{'-':>15s}"
         print(f"{name:46s} {seconds:9.2f} {serial_s / seconds:8.2f}x {cost} {cpu_s[name]:13.2f}")
+    for name in [name for name in timings if name in fixed_s]:
+        bound = cpu_s["local, 1 worker"] / (cpu_s[name] / 2 + fixed_s[name])
+        print(
+            f"speed-up if the 2 cores were free, {name}: {bound:.2f}x (task CPU / 2 + fixed cost)"
+        )
     for kind in ("started in the call", "already running"):
         local, remote = (
             timings[f"local, 2 workers, pool {kind}"],
