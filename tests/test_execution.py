@@ -326,6 +326,7 @@ def test_invalid_settings_are_one_clear_line(kwargs: dict, message: str) -> None
 
 def test_auto_uses_the_usable_cores() -> None:
     assert run_tasks(abs, [-1, -2, -3], workers="auto", progress=False) == [1, 2, 3]
+    assert run_tasks(abs, [], workers=2) == []
 
 
 def test_missing_ray_is_one_line_naming_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
