@@ -10,7 +10,7 @@ Every configuration runs the same number of Adam iterations on the same data (a 
 control-affine function plus noise); "8 sequential" is eight separate ``fit_gp(restarts=1)`` calls
 on freshly built models, the reference that batching must beat. Times are medians over
 ``--repeats`` interleaved runs after one warm-up fit. torch/BLAS threads are pinned with
-threadpoolctl (``--threads``, default 2 = this machine's cores, as in DESIGN.md's training figures;
+threadpoolctl (``--threads``, default 2;
 batching gains less with 1 thread, since it then only saves per-iteration overhead). The machine
 is shared: the load average is printed before and after; report it with the numbers.
 """
@@ -26,7 +26,9 @@ from collections.abc import Callable
 import torch
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.gp.models import ControlAffineGP, fit_gp, restart_batch_size
+from flatgp_torch.gp.fit import fit_gp
+from flatgp_torch.gp.model import ControlAffineGP
+from flatgp_torch.gp.restarts import restart_batch_size
 
 RESTARTS = 8
 
@@ -57,7 +59,7 @@ def configurations(
             ControlAffineGP(x, y), restarts=RESTARTS, **options
         ),
         f"{RESTARTS} batched (naive)": lambda: fit_gp(
-            ControlAffineGP(x, y), restarts=RESTARTS, batch_size=RESTARTS, **options
+            ControlAffineGP(x, y), restarts=RESTARTS, restart_chunk=RESTARTS, **options
         ),
         f"{RESTARTS} sequential": lambda: [
             fit_gp(ControlAffineGP(x, y), **options) for _ in range(RESTARTS)

@@ -35,6 +35,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 )
 # The torch-free half of the GP side (numpy runtime, shared defaults): never torch, never a training module.
 RUNTIME = (
+    "flatgp_torch.gp.defaults",
     "flatgp_torch.gp.np_kernels",
     "flatgp_torch.gp.posterior_file",
     "flatgp_torch.gp.posterior",

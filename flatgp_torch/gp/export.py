@@ -31,6 +31,7 @@ from gpytorch.means import ConstantMean, Mean, ZeroMean
 from gpytorch.models import ExactGP
 from numpy.typing import NDArray
 
+from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.gp.kernels import ControlAffineKernel
 from flatgp_torch.gp.means import AffineMean
 from flatgp_torch.gp.np_kernels import SUPPORTED_KERNELS_TEXT, StationaryKernel
@@ -50,7 +51,7 @@ def export_posterior(
     path: str | os.PathLike[str],
     *,
     metadata: Mapping[str, Any] | None = None,
-    max_cholesky_size: int = 10_000,
+    max_cholesky_size: int = MAX_CHOLESKY_SIZE,
 ) -> Path:
     r"""Write the exact float64 posterior of a fitted control-affine GP to a safetensors file.
 
@@ -69,7 +70,8 @@ def export_posterior(
     :param path: destination, written atomically (temporary file, fsync, rename).
     :param metadata: JSON-serialisable user metadata stored under ``"user"``.
     :param max_cholesky_size: largest number of training points to factorise (the factor takes
-        :math:`8 N^2` bytes); larger models are refused rather than approximated.
+        :math:`8 N^2` bytes; default :data:`~flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`, the
+        config passes ``gp.max_cholesky_size``); larger models are refused rather than approximated.
     :returns: ``path`` as a :class:`~pathlib.Path`.
     """
     # Transformed hyperparameters (softplus of the raw values) are evaluated in float64 too.

@@ -125,6 +125,28 @@ class ControlAffineKernel(Kernel):
         r"""Always False: the :math:`u_j u'_j` factors make the kernel non-stationary."""
         return False
 
+    @property
+    def beta_kernel(self) -> Kernel:
+        r"""The one :math:`k_\beta` shared by all inputs (the constructor's ``beta_kernel``).
+
+        With ``m`` separate kernels there is no single one: an ``AttributeError`` then names
+        ``beta_kernels`` and :meth:`beta_kernel_for`.
+        """
+        beta_kernels = self.beta_kernels
+        if len(beta_kernels) == 1:
+            return beta_kernels[0]
+        raise AttributeError(
+            f"this ControlAffineKernel has {len(beta_kernels)} separate beta kernels, one per "
+            "input: use kernel.beta_kernels[j] or kernel.beta_kernel_for(j)"
+        )
+
+    def __getattr__(self, name: str):
+        if name == "beta_kernel":
+            # Reached only when the property raised; torch's Module.__getattr__ would replace
+            # its message by a bare "no attribute", so raise it again from here.
+            return type(self).beta_kernel.fget(self)
+        return super().__getattr__(name)
+
     def beta_kernel_for(self, j: int) -> Kernel:
         r""":math:`k_{\beta_j}`, the kernel of input ``j`` (``0 <= j < num_inputs``)."""
         if not 0 <= j < self.num_inputs:

@@ -111,7 +111,8 @@ def test_unsupported_models_are_refused(tmp_path, rng):
 
 
 def test_fitted_control_affine_gp_matches_gpytorch(tmp_path, rng):
-    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.fit import fit_gp
+    from flatgp_torch.gp.model import ControlAffineGP
 
     x = rng.uniform(-2, 2, (80, 3))
     y = np.sin(x[:, 0]) + (1.5 + np.cos(x[:, 1])) * x[:, 2] + 0.05 * rng.standard_normal(80)
@@ -123,7 +124,7 @@ def test_fitted_control_affine_gp_matches_gpytorch(tmp_path, rng):
 def test_float32_model_is_exported_in_float64(tmp_path, rng):
     import copy
 
-    from flatgp_torch.gp.models import ControlAffineGP
+    from flatgp_torch.gp.model import ControlAffineGP
 
     x = rng.uniform(-2, 2, (50, 3))
     y = np.sin(x[:, 0]) + x[:, 2]

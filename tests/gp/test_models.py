@@ -12,16 +12,15 @@ import torch
 from gpytorch.constraints import GreaterThan, Interval, Positive
 from gpytorch.kernels import RBFKernel, ScaleKernel
 
-from flatgp_torch.gp.means import AffineMean
-from flatgp_torch.gp.models import (
+from flatgp_torch.gp.defaults import (
     LENGTHSCALE_LOWER_BOUND,
     NOISE_LOWER_BOUND,
     OUTPUTSCALE_LOWER_BOUND,
-    ControlAffineGP,
-    FitRecord,
-    fit_gp,
-    restart_batch_size,
 )
+from flatgp_torch.gp.fit import FitRecord, fit_gp
+from flatgp_torch.gp.means import AffineMean
+from flatgp_torch.gp.model import ControlAffineGP
+from flatgp_torch.gp.restarts import restart_batch_size
 
 DTYPE = torch.float64
 
@@ -239,8 +238,8 @@ def test_restarts_keep_the_lowest_final_loss_in_an_unbatched_model() -> None:
 def test_batched_restarts_equal_sequential_fits_of_the_same_initialisation() -> None:
     x, y = control_affine_data(60, seed=13)
     options = {"iterations": 10, "restarts": 3, "seed": 5, "progress": False}
-    batched_model, batched = fit_gp(ControlAffineGP(x, y), batch_size=3, **options)
-    sequential_model, sequential = fit_gp(ControlAffineGP(x, y), batch_size=1, **options)
+    batched_model, batched = fit_gp(ControlAffineGP(x, y), restart_chunk=3, **options)
+    sequential_model, sequential = fit_gp(ControlAffineGP(x, y), restart_chunk=1, **options)
     assert batched.batch_sizes == (3,) and sequential.batch_sizes == (1, 1, 1)
     np.testing.assert_allclose(batched.loss_history, sequential.loss_history, rtol=1e-9)
     np.testing.assert_allclose(batched.final_loss, sequential.final_loss, rtol=1e-9)
@@ -304,7 +303,7 @@ def test_progress_bar_is_shown_unless_disabled(capsys) -> None:
         ({"restarts": 0}, "restarts must be an int >= 1"),
         ({"lr": -1.0}, "lr must be a positive"),
         ({"optimizer": "sgd"}, "optimizer must be 'adam' or 'lbfgs'"),
-        ({"batch_size": 0}, "batch_size must be None or an int >= 1"),
+        ({"restart_chunk": 0}, "restart_chunk must be an int >= 1"),
         ({"max_cholesky_size": 0}, "max_cholesky_size"),
     ],
 )
@@ -397,7 +396,7 @@ def test_a_non_finite_batched_restart_stops_its_chunk_and_keeps_the_best() -> No
     x, y = control_affine_data(40, seed=25)
     model = ControlAffineGP(x, y + 3.0, mean_module=CliffMean(0.0))
     model, record = fit_gp(
-        model, iterations=40, lr=1.0, optimizer="lbfgs", restarts=2, batch_size=2, progress=False
+        model, iterations=40, lr=1.0, optimizer="lbfgs", restarts=2, restart_chunk=2, progress=False
     )
     assert record.batch_sizes == (2,) and record.steps[0] == record.steps[1] < 40
     assert np.isfinite(record.final_loss).all()

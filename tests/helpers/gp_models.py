@@ -1,7 +1,7 @@
 """Hand-built gpytorch models around a ControlAffineKernel and gpytorch's own predictions of them.
 
 Shared by the tests of the export and of the posterior runtime: the reference is gpytorch's
-exact eval-mode prediction, independent of :mod:`flatgp_torch.gp.models` and of the export.
+exact eval-mode prediction, independent of :mod:`flatgp_torch.gp.model` and of the export.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ BIG = 10**6  # gpytorch.settings.max_cholesky_size: never CG / Lanczos in the re
 
 
 class ExactGPModel(gpytorch.models.ExactGP):
-    """The plainest ExactGP around a ControlAffineKernel (independent of models.py)."""
+    """The plainest ExactGP around a ControlAffineKernel (independent of ControlAffineGP)."""
 
     def __init__(self, x, y, kernel, mean):
         super().__init__(x, y, gpytorch.likelihoods.GaussianLikelihood())
