@@ -134,3 +134,16 @@ def test_float32_model_is_exported_in_float64(tmp_path, rng):
     posterior = load_posterior(export_posterior(model, tmp_path / "p.safetensors"))
     assert posterior.metadata["num_train"] == 50
     assert_matches_gpytorch(copy.deepcopy(model).double(), posterior, rng)
+
+
+def test_the_default_size_limit_is_the_shared_max_cholesky_size(tmp_path) -> None:
+    from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
+    from flatgp_torch.gp.model import ControlAffineGP
+
+    rng = np.random.default_rng(11)
+    x = torch.from_numpy(rng.uniform(-1, 1, (MAX_CHOLESKY_SIZE + 1, 3)))
+    model = ControlAffineGP(x, x[:, 0].clone())
+    message = f"more than max_cholesky_size={MAX_CHOLESKY_SIZE}"
+    with pytest.raises(ValueError, match=message):
+        export_posterior(model, tmp_path / "p.safetensors")
+    assert not (tmp_path / "p.safetensors").exists()

@@ -317,3 +317,14 @@ def test_bad_arguments_raise_clear_errors() -> None:
 def test_docstring_example_runs() -> None:
     result = doctest.testmod(flatgp_torch.gp.kernels, raise_on_error=True)
     assert result.attempted > 0
+
+
+def test_beta_kernel_is_the_shared_block_or_an_error_naming_beta_kernels() -> None:
+    shared = ControlAffineKernel(RBFKernel(), RBFKernel(), num_inputs=2)
+    assert shared.beta_kernel is shared.beta_kernels[0] is shared.beta_kernel_for(1)
+    separate = ControlAffineKernel(RBFKernel(), [RBFKernel(), RBFKernel()], num_inputs=2)
+    with pytest.raises(AttributeError, match=r"2 separate beta kernels.*beta_kernels\[j\]"):
+        _ = separate.beta_kernel
+    assert not hasattr(separate, "beta_kernel")
+    with pytest.raises(AttributeError, match="no attribute 'not_a_kernel'"):
+        _ = separate.not_a_kernel
