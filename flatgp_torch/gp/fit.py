@@ -27,13 +27,15 @@ from tqdm import tqdm
 
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.gp.jitter import JitterEscalation
+from flatgp_torch.gp.objectives import ElboObjective, ExactObjective, Objective
 from flatgp_torch.gp.restarts import restart_batch, restart_batch_size, restart_initialisations
+from flatgp_torch.gp.sparse_model import SparseControlAffineGP
 
 __all__ = ["FitRecord", "fit_gp"]
 
 _LBFGS_MAX_EVALUATIONS = 25
 
-ModelT = TypeVar("ModelT", bound=gpytorch.models.ExactGP)
+ModelT = TypeVar("ModelT", bound=gpytorch.models.ExactGP | SparseControlAffineGP)
 
 
 @dataclass(frozen=True)
@@ -61,22 +63,6 @@ class FitRecord:
     wall_time_s: float
     jitter: float
     optimizer: str
-
-
-def _negative_mll(model: gpytorch.models.ExactGP) -> torch.Tensor:
-    r"""Negative log marginal likelihood (with log priors) per data point, one value per batch element.
-
-    Unlike :class:`gpytorch.mlls.ExactMarginalLogLikelihood`, which adds the priors of *all*
-    batch elements to each element, each batch element gets only its own prior terms, so a
-    batch of restarts is exactly a set of independent problems.
-    """
-    train_x, train_y = model.train_inputs[0], model.train_targets
-    log_likelihood = model.likelihood(model(train_x)).log_prob(train_y)
-    batch = log_likelihood.shape
-    for _, module, prior, closure, _ in model.named_priors():
-        log_prior = prior.log_prob(closure(module))
-        log_likelihood = log_likelihood + log_prior.reshape(*batch, -1).sum(dim=-1)
-    return -log_likelihood / train_y.size(-1)
 
 
 def _make_optimizer(name: str, parameters: list[torch.nn.Parameter], lr: float):
@@ -108,8 +94,9 @@ def _set_parameter_values(model: torch.nn.Module, values: list[torch.Tensor]) ->
 
 
 def _train(
-    model: gpytorch.models.ExactGP,
+    model: gpytorch.models.GP,
     *,
+    objective: Objective,
     restart_batched: bool,
     iterations: int,
     lr: float,
@@ -143,7 +130,7 @@ def _train(
     def closure() -> torch.Tensor:
         optimizer.zero_grad()
         try:
-            loss = per_restart(_negative_mll(model))
+            loss = per_restart(objective.step_loss(model))
         except NanError as error:
             raise _NonFiniteEvaluation(str(error).splitlines()[0]) from error
         if not torch.isfinite(loss).all():
@@ -166,6 +153,7 @@ def _train(
 
     shown = 0
     for _ in range(iterations):
+        objective.new_step()
         try:
             jitter.run(step)
         except _NonFiniteEvaluation as error:
@@ -186,7 +174,7 @@ def _train(
         progress.set_postfix(loss=f"{evaluations[0].min().item():.4f}", refresh=False)
     steps = len(history)
     with torch.no_grad():
-        final = jitter.run(lambda: per_restart(_negative_mll(model)))
+        final = jitter.run(lambda: per_restart(objective.full_loss(model)))
     progress.update(iterations - shown)
     padded = history + [final] * (iterations - steps)
     return torch.stack(padded, dim=-1).cpu().numpy(), final.cpu().numpy(), steps
@@ -208,14 +196,22 @@ def fit_gp(
     optimizer: str = "adam",
     max_cholesky_size: int = MAX_CHOLESKY_SIZE,
     restart_chunk: int | None = None,
+    batch_size: int | None = None,
 ) -> tuple[ModelT, FitRecord]:
-    r"""Maximise the exact marginal likelihood of an ExactGP (e.g. :class:`~flatgp_torch.gp.model.ControlAffineGP`).
+    r"""Fit an ExactGP (e.g. :class:`~flatgp_torch.gp.model.ControlAffineGP`) or a
+    :class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP`.
 
-    Minimises :math:`-\frac1N \log p(y \mid X, \theta)` (plus log priors / N) over all
-    parameters of the model and its likelihood, with an exact Cholesky factorisation for up to
+    An ExactGP: minimises :math:`-\frac1N \log p(y \mid X, \theta)` (plus log priors / N) over
+    all parameters of the model and its likelihood, with an exact Cholesky factorisation for up to
     ``max_cholesky_size`` training points (default
     :data:`~flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`; gpytorch's own default switches to
     conjugate gradients above 800 points).
+
+    A sparse GP: minimises the negative ELBO per data point (:mod:`~flatgp_torch.gp.objectives`)
+    over the hyperparameters, the inducing points and the variational distribution, each step on
+    a minibatch of ``batch_size`` rows drawn without replacement (seeded by ``seed``; ``None``:
+    all rows). Its loss history holds the minibatch estimates, its final loss the ELBO on all the
+    data. Restarts are fitted one after the other (chunks of one).
 
     ``restarts = R > 1`` fits R initialisations: the model as given and R - 1 copies whose
     lower-bounded hyperparameters (lengthscales, outputscales, noise) are perturbed log-uniformly
@@ -237,17 +233,32 @@ def fit_gp(
     direction) ends that chunk's fit at its last finite point (:attr:`FitRecord.steps` <
     ``iterations``; the rest of the loss history repeats its loss).
 
+    :param restart_chunk: restarts per batched model (default: the rule of
+        :func:`~flatgp_torch.gp.restarts.restart_batch_size`; exact GPs only).
+    :param batch_size: minibatch size of a sparse GP's ELBO (an ExactGP always uses all N points).
     :returns: ``(model, record)``: the same model object, fitted in place and left in eval mode,
         and a :class:`FitRecord`. For a model with its own batch dimensions (independent GPs),
         ``restarts`` must be 1 and the recorded loss is the sum over those GPs.
     """
-    if not isinstance(model, gpytorch.models.ExactGP):
-        raise TypeError(f"model must be a gpytorch ExactGP, got {type(model).__name__}")
+    sparse = isinstance(model, SparseControlAffineGP)
+    if not (sparse or isinstance(model, gpytorch.models.ExactGP)):
+        raise TypeError(
+            f"model must be a gpytorch ExactGP or a SparseControlAffineGP, got {type(model).__name__}"
+        )
     _check_int("iterations", iterations, 1)
     _check_int("restarts", restarts, 1)
     _check_int("max_cholesky_size", max_cholesky_size, 1)
     if restart_chunk is not None:
         _check_int("restart_chunk", restart_chunk, 1)
+        if sparse and restart_chunk > 1:
+            raise ValueError("restart_chunk > 1 needs an ExactGP: sparse restarts run one by one")
+    if batch_size is not None:
+        _check_int("batch_size", batch_size, 1)
+        if not sparse:
+            raise ValueError(
+                "batch_size (a minibatch size) applies to a SparseControlAffineGP; "
+                "an ExactGP is fitted on all N points"
+            )
     if not (isinstance(lr, int | float) and math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr must be a positive finite number, got {lr!r}")
     if optimizer not in ("adam", "lbfgs"):
@@ -258,13 +269,17 @@ def fit_gp(
             f"restarts > 1 needs a non-batched model; got training inputs of shape {tuple(train_x.shape)}"
         )
     num_data = train_x.size(-2)
-    chunk = (
-        restart_batch_size(num_data, restarts)
-        if restart_chunk is None
-        else min(restart_chunk, restarts)
-    )
+    if sparse:
+        chunk = 1
+        generator = torch.Generator().manual_seed(seed)
+        objective: Objective = ElboObjective(num_data, batch_size, generator)
+    else:
+        chunk = restart_batch_size(num_data, restarts) if restart_chunk is None else restart_chunk
+        objective = ExactObjective()
+    chunk = min(chunk, restarts)
     jitter = JitterEscalation(train_x.dtype, num_data)
     train_options = {
+        "objective": objective,
         "iterations": iterations,
         "lr": lr,
         "optimizer_name": optimizer,
