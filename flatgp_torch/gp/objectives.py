@@ -36,12 +36,13 @@ def _log_prior(model: gpytorch.Module, batch: torch.Size) -> torch.Tensor | floa
 class Objective(ABC):
     r"""A loss per data point: :meth:`step_loss` for an optimiser step, :meth:`full_loss` for the record."""
 
+    @abstractmethod
     def new_step(self) -> None:
-        """Draw what the next step's evaluations share (a minibatch); nothing for an exact loss."""
+        """Draw what the next step's evaluations share (a minibatch)."""
 
+    @abstractmethod
     def step_loss(self, model: gpytorch.models.GP) -> torch.Tensor:
         """The loss the next optimiser step minimises, one value per batch element."""
-        return self.full_loss(model)
 
     @abstractmethod
     def full_loss(self, model: gpytorch.models.GP) -> torch.Tensor:
@@ -50,6 +51,12 @@ class Objective(ABC):
 
 class ExactObjective(Objective):
     """Negative exact log marginal likelihood (with log priors) per data point."""
+
+    def new_step(self) -> None:
+        """Nothing to draw: every step sees all the data."""
+
+    def step_loss(self, model: gpytorch.models.GP) -> torch.Tensor:
+        return self.full_loss(model)
 
     def full_loss(self, model: gpytorch.models.GP) -> torch.Tensor:
         train_x, train_y = model.train_inputs[0], model.train_targets
