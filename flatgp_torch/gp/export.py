@@ -19,31 +19,28 @@ from __future__ import annotations
 import copy
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from gpytorch.kernels import Kernel, MaternKernel, RBFKernel, ScaleKernel
 from gpytorch.likelihoods import GaussianLikelihood
-from gpytorch.means import ConstantMean, Mean, ZeroMean
 from gpytorch.models import ExactGP
-from numpy.typing import NDArray
 
+from flatgp_torch.gp.conversion import (
+    control_affine_gram,
+    mean_from_gpytorch,
+    stationary_kernel_from_gpytorch,
+)
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.gp.kernels import ControlAffineKernel
-from flatgp_torch.gp.means import AffineMean
-from flatgp_torch.gp.np_kernels import SUPPORTED_KERNELS_TEXT, StationaryKernel
-from flatgp_torch.gp.posterior_file import MeanSpec, PosteriorFile, write_posterior_file
+from flatgp_torch.gp.posterior_file import PosteriorFile, write_posterior_file
 
 __all__ = ["export_posterior"]
 
-FloatArray = NDArray[np.float64]
-
 #: Relative jitters (times the mean of diag(K + sigma^2 I)) tried after a failed Cholesky.
 _JITTERS = (1e-10, 1e-9, 1e-8, 1e-7, 1e-6)
-_MATERN_PROFILES = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}
 
 
 def export_posterior(
@@ -114,9 +111,9 @@ def export_posterior(
             raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
     num_inputs = kernel.num_inputs
     state_dim = width - num_inputs
-    alpha_kernel = _stationary_from_gpytorch(kernel.alpha_kernel, state_dim, "alpha_kernel")
+    alpha_kernel = stationary_kernel_from_gpytorch(kernel.alpha_kernel, state_dim, "alpha_kernel")
     beta_kernels = tuple(
-        _stationary_from_gpytorch(beta, state_dim, f"beta_kernels[{j}]")
+        stationary_kernel_from_gpytorch(beta, state_dim, f"beta_kernels[{j}]")
         for j, beta in enumerate(kernel.beta_kernels)
     )
     noise = likelihood.noise.detach().to(torch.float64).reshape(-1)
@@ -124,9 +121,9 @@ def export_posterior(
         raise ValueError(
             f"likelihood.noise must be a single value, got shape {tuple(likelihood.noise.shape)}"
         )
-    mean, prior_mean_train = _mean_from_gpytorch(model.mean_module, inputs)
+    mean, prior_mean_train = mean_from_gpytorch(model.mean_module, inputs)
     train_inputs = inputs.numpy()
-    gram = _control_affine_gram(alpha_kernel, beta_kernels, train_inputs, num_inputs)
+    gram = control_affine_gram(alpha_kernel, beta_kernels, train_inputs, train_inputs, num_inputs)
     gram[np.diag_indices(num_train)] += float(noise[0])
     factor, jitter = _cholesky_with_jitter(torch.from_numpy(gram))
     residual = targets - torch.from_numpy(prior_mean_train)
@@ -145,94 +142,6 @@ def export_posterior(
         user_metadata=user_metadata,
     )
     return write_posterior_file(path, contents)
-
-
-def _stationary_from_gpytorch(kernel: Kernel, state_dim: int, where: str) -> StationaryKernel:
-    """Convert a supported gpytorch block kernel; anything else is refused with the supported list."""
-    outer, base, outputscale = kernel, kernel, 1.0
-    if type(kernel) is ScaleKernel:
-        base = kernel.base_kernel
-        scale = kernel.outputscale.detach().reshape(-1)
-        if scale.numel() != 1:
-            raise ValueError(
-                f"{where}: batched kernels are not supported (outputscale {tuple(scale.shape)})"
-            )
-        outputscale = float(scale[0])
-    if type(base) is RBFKernel:
-        profile = "rbf"
-    elif type(base) is MaternKernel and base.nu in _MATERN_PROFILES:
-        profile = _MATERN_PROFILES[base.nu]
-    else:
-        name = type(base).__name__ + (f"(nu={base.nu})" if type(base) is MaternKernel else "")
-        if base is not kernel:
-            name = f"ScaleKernel({name})"
-        raise ValueError(
-            f"{where}: unsupported block kernel {name}; supported: {SUPPORTED_KERNELS_TEXT}"
-        )
-    lengthscale = base.lengthscale.detach().to(device="cpu", dtype=torch.float64).reshape(-1)
-    if base.lengthscale.dim() > 2:
-        raise ValueError(
-            f"{where}: batched kernels are not supported (lengthscale {tuple(base.lengthscale.shape)})"
-        )
-    dims = None if outer.active_dims is None else tuple(int(d) for d in outer.active_dims.tolist())
-    if (
-        base is not outer
-        and base.active_dims is not None
-        and (dims is None or tuple(base.active_dims.tolist()) != dims)
-    ):
-        raise ValueError(
-            f"{where}: set active_dims on the ScaleKernel, not only on its base kernel "
-            "(ScaleKernel ignores the base kernel's active_dims)"
-        )
-    block = StationaryKernel(profile, lengthscale.numpy(), outputscale, dims)
-    try:
-        block.check_state_dim(state_dim)
-    except ValueError as error:
-        raise ValueError(f"{where}: {error}") from None
-    return block
-
-
-def _mean_from_gpytorch(mean: Mean, inputs: torch.Tensor) -> tuple[MeanSpec, FloatArray]:
-    """The spec of a supported mean module and its values at the training ``inputs``."""
-    num_train = inputs.shape[0]
-    if type(mean) is ZeroMean:
-        return MeanSpec("zero"), np.zeros(num_train)
-    if type(mean) is ConstantMean:
-        constant = mean.constant.detach().to(dtype=torch.float64).reshape(-1)
-        if constant.numel() != 1:
-            raise ValueError(
-                f"batched ConstantMean is not supported (constant {tuple(mean.constant.shape)})"
-            )
-        value = float(constant[0])
-        return MeanSpec("constant", constant=value), np.full(num_train, value)
-    if isinstance(mean, AffineMean):
-        if mean.spec is not None:
-            try:
-                json.dumps(mean.spec, allow_nan=False)
-            except (TypeError, ValueError) as error:
-                raise TypeError(f"AffineMean.spec must be JSON-serialisable: {error}") from None
-        with torch.no_grad():
-            values = mean(inputs).detach().to(dtype=torch.float64).reshape(-1)
-        return MeanSpec("affine", system=mean.spec), values.numpy().copy()
-    raise TypeError(
-        f"unsupported mean module {type(mean).__name__}; supported: ZeroMean, ConstantMean, AffineMean"
-    )
-
-
-def _control_affine_gram(
-    alpha_kernel: StationaryKernel,
-    beta_kernels: Sequence[StationaryKernel],
-    train_inputs: FloatArray,
-    num_inputs: int,
-) -> FloatArray:
-    r""":math:`K = K_\alpha + \sum_j (u_j u_j^\top) \odot K_{\beta_j}` at the training inputs."""
-    z, u = train_inputs[:, :-num_inputs], train_inputs[:, -num_inputs:]
-    gram = alpha_kernel.gram(z, z)
-    beta_grams = [beta.gram(z, z) for beta in beta_kernels]
-    for j in range(num_inputs):
-        beta_gram = beta_grams[0 if len(beta_grams) == 1 else j]
-        gram += u[:, j, None] * beta_gram * u[None, :, j]
-    return gram
 
 
 def _cholesky_with_jitter(matrix: torch.Tensor) -> tuple[torch.Tensor, float]:
