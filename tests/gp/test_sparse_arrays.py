@@ -15,7 +15,7 @@ from flatgp_torch.gp.means import AffineMean
 from flatgp_torch.gp.model import ControlAffineGP
 from flatgp_torch.gp.sparse_arrays import sparse_posterior_arrays
 from flatgp_torch.gp.sparse_model import SparseControlAffineGP
-from tests.gp.test_sparse_model import control_affine_data
+from tests.helpers.gp_models import control_affine_data
 
 
 def _fitted(m: int, mean: bool, matern: bool) -> SparseControlAffineGP:

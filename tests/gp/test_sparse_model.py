@@ -11,18 +11,9 @@ from flatgp_torch.gp.fit import fit_gp
 from flatgp_torch.gp.model import ControlAffineGP
 from flatgp_torch.gp.objectives import ElboObjective
 from flatgp_torch.gp.sparse_model import SparseControlAffineGP
+from tests.helpers.gp_models import control_affine_data
 
 DTYPE = torch.float64
-
-
-def control_affine_data(num_data: int, seed: int, m: int = 1):
-    r""":math:`v = \sin z_0 + \sum_j (1 + 0.5 \cos z_1) u_j` + noise, z ~ N(0, I), u ~ U(-2, 2)."""
-    rng = np.random.default_rng(seed)
-    z = rng.normal(size=(num_data, 2))
-    u = rng.uniform(-2, 2, size=(num_data, m))
-    v = np.sin(z[:, 0]) + ((1 + 0.5 * np.cos(z[:, [1]])) * u).sum(-1)
-    v = v + 0.05 * rng.normal(size=num_data)
-    return torch.from_numpy(np.column_stack([z, u])), torch.from_numpy(v)
 
 
 def test_inducing_points_start_at_evenly_spaced_rows_and_q_at_the_prior() -> None:
@@ -94,7 +85,7 @@ def test_sparse_restarts_run_one_by_one_and_keep_the_best() -> None:
     with torch.no_grad():
         loss = ElboObjective(200, None, torch.Generator()).full_loss(model)
     np.testing.assert_allclose(loss[0], record.final_loss[record.best], rtol=1e-10)
-    again, repeated = fit_gp(SparseControlAffineGP(x, y, num_inducing=8), restarts=3, **options)
+    _, repeated = fit_gp(SparseControlAffineGP(x, y, num_inducing=8), restarts=3, **options)
     np.testing.assert_array_equal(repeated.loss_history, record.loss_history)
 
 

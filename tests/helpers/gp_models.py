@@ -6,13 +6,20 @@ exact eval-mode prediction, independent of :mod:`flatgp_torch.gp.model` and of t
 
 from __future__ import annotations
 
+import math
+from typing import TYPE_CHECKING
+
 import gpytorch
 import numpy as np
+import scipy.linalg
 import torch
 from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
 from gpytorch.means import ConstantMean, ZeroMean
 
 from flatgp_torch.gp.kernels import ControlAffineKernel
+
+if TYPE_CHECKING:
+    from flatgp_torch.gp.model import ControlAffineGP
 
 BIG = 10**6  # gpytorch.settings.max_cholesky_size: never CG / Lanczos in the reference
 
@@ -87,3 +94,43 @@ def assert_matches_gpytorch(model, posterior, rng, batch=40) -> None:
     np.testing.assert_allclose(
         [single_mean, single_var], [mean_ref[3], var_ref[3]], rtol=1e-8, atol=1e-10
     )
+
+
+def control_affine_data(num_data: int, seed: int, noise_std: float = 0.05, m: int = 1):
+    r""":math:`v = \sin z_0 + 0.5 z_1 + (1 + 0.5 \cos z_0) \sum_j u_j` + noise, z ~ N(0, I), u ~ U(-2, 2)^m."""
+    rng = np.random.default_rng(seed)
+    z = rng.normal(size=(num_data, 2))
+    u = rng.uniform(-2, 2, size=(num_data, m))
+    v = np.sin(z[:, 0]) + 0.5 * z[:, 1] + (1 + 0.5 * np.cos(z[:, 0])) * u.sum(axis=-1)
+    v = v + noise_std * rng.normal(size=num_data)
+    return torch.from_numpy(np.column_stack([z, u])), torch.from_numpy(v)
+
+
+def numpy_rbf(
+    z1: np.ndarray, z2: np.ndarray, lengthscale: np.ndarray, outputscale: float
+) -> np.ndarray:
+    d = (z1[:, None, :] - z2[None, :, :]) / lengthscale
+    return outputscale * np.exp(-0.5 * np.sum(d**2, axis=-1))
+
+
+def hyperparameters(model: ControlAffineGP) -> dict[str, np.ndarray]:
+    alpha, beta = model.covar_module.alpha_kernel, model.covar_module.beta_kernel_for(0)
+    return {
+        "alpha_lengthscale": alpha.base_kernel.lengthscale.detach().numpy().reshape(-1),
+        "alpha_outputscale": alpha.outputscale.item(),
+        "beta_lengthscale": beta.base_kernel.lengthscale.detach().numpy().reshape(-1),
+        "beta_outputscale": beta.outputscale.item(),
+        "noise": model.likelihood.noise.item(),
+    }
+
+
+def numpy_negative_mll(x: np.ndarray, y: np.ndarray, h: dict[str, np.ndarray]) -> float:
+    r"""Independent :math:`\frac{1}{2N}(y^\top K^{-1} y + \log\det K + N\log 2\pi)` (m = 1, zero mean)."""
+    z, u = x[:, :-1], x[:, -1]
+    k = numpy_rbf(z, z, h["alpha_lengthscale"], h["alpha_outputscale"])
+    k += u[:, None] * numpy_rbf(z, z, h["beta_lengthscale"], h["beta_outputscale"]) * u[None, :]
+    k += h["noise"] * np.eye(len(y))
+    factor = scipy.linalg.cho_factor(k, lower=True)
+    quadratic = y @ scipy.linalg.cho_solve(factor, y)
+    logdet = 2 * np.sum(np.log(np.diag(factor[0])))
+    return 0.5 * (quadratic + logdet + len(y) * math.log(2 * math.pi)) / len(y)

@@ -1,4 +1,5 @@
-"""ControlAffineGP.alpha_beta_posterior against gpytorch's own predictions and an independent numpy posterior."""
+"""ControlAffineGP: batches of independent GPs, and alpha_beta_posterior against gpytorch's own predictions and
+an independent numpy posterior."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from hypothesis import strategies as st
 from flatgp_torch.gp.means import AffineMean
 from flatgp_torch.gp.model import ControlAffineGP
 from tests.helpers.budget import examples
-from tests.helpers.gp_models import BIG, randomise
+from tests.helpers.gp_models import BIG, control_affine_data, randomise
 
 DTYPE = torch.float64
 
@@ -111,7 +112,7 @@ def test_joint_posterior_equals_an_independent_numpy_gaussian_conditioning() -> 
         np.testing.assert_allclose(posterior.covariance[b], block, rtol=1e-8, atol=1e-10)
 
 
-def test_batched_model_equals_its_independent_members() -> None:
+def test_batched_alpha_beta_posterior_equals_independent_models() -> None:
     rng = np.random.default_rng(5)
     (x0, y0), (x1, y1) = _data(rng, 30, 2, 1), _data(rng, 30, 2, 1)
     batched = ControlAffineGP(torch.stack([x0, x1]), torch.stack([y0, y1])).eval()
@@ -134,3 +135,17 @@ def test_bad_calls_raise_clear_errors() -> None:
     model.eval()
     with pytest.raises(ValueError, match=r"z must have shape \(\.\.\., B, n\) with n = 2"):
         model.alpha_beta_posterior(torch.zeros(3, 3, dtype=DTYPE))
+
+
+def test_batched_model_predicts_like_independent_models() -> None:
+    xs, ys = zip(*(control_affine_data(25, seed=s) for s in (3, 4)), strict=True)
+    batched = ControlAffineGP(torch.stack(xs), torch.stack(ys)).eval()
+    x_test = torch.stack([control_affine_data(7, seed=s)[0] for s in (5, 6)])
+    assert batched.batch_shape == torch.Size([2])
+    with torch.no_grad():
+        joint = batched(x_test)
+        for i in range(2):
+            single = ControlAffineGP(xs[i], ys[i]).eval()
+            prediction = single(x_test[i])
+            torch.testing.assert_close(joint.mean[i], prediction.mean)
+            torch.testing.assert_close(joint.variance[i], prediction.variance)
