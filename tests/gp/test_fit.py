@@ -218,3 +218,14 @@ def test_a_non_finite_initial_point_raises() -> None:
     model.mean_module.constant.data.fill_(2.0)
     with pytest.raises(RuntimeError, match="not finite at the initial hyperparameters"):
         fit_gp(model, iterations=5, progress=False)
+
+
+def test_the_size_limits_of_fit_and_export_are_the_one_shared_default() -> None:
+    import inspect
+
+    from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
+    from flatgp_torch.gp.export import export_posterior
+
+    for function in (fit_gp, export_posterior):
+        default = inspect.signature(function).parameters["max_cholesky_size"].default
+        assert default is MAX_CHOLESKY_SIZE, function.__name__

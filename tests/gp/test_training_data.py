@@ -10,8 +10,6 @@ from tests.helpers.gp_models import (
     control_affine_data,
 )
 
-DTYPE = torch.float64
-
 
 def test_numpy_data_is_accepted() -> None:
     x, y = control_affine_data(10, seed=7)
