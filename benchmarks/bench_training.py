@@ -5,6 +5,7 @@ Usage::
     python benchmarks/bench_training.py                 # N in {250, 1000}
     python benchmarks/bench_training.py --large         # also N = 4000 (takes many minutes)
     python benchmarks/bench_training.py --sizes 250 500 --repeats 5
+    python benchmarks/bench_training.py --sparse 128 256 --sizes 10000 100000 --threads 1
 
 Every configuration runs the same number of Adam iterations on the same data (a known
 control-affine function plus noise); "8 sequential" is eight separate ``fit_gp(restarts=1)`` calls
@@ -13,6 +14,10 @@ on freshly built models, the reference that batching must beat. Times are median
 threadpoolctl (``--threads``, default 2;
 batching gains less with 1 thread, since it then only saves per-iteration overhead). The machine
 is shared: the load average is printed before and after; report it with the numbers.
+
+``--sparse M ...`` instead times :class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP`
+fits (minibatch ELBO, ``--batch-size`` rows per Adam step) for each N and M: the median wall time
+per optimiser step, which should not grow with N.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from threadpoolctl import threadpool_limits
 from flatgp_torch.gp.fit import fit_gp
 from flatgp_torch.gp.model import ControlAffineGP
 from flatgp_torch.gp.restarts import restart_batch_size
+from flatgp_torch.gp.sparse_model import SparseControlAffineGP
 
 RESTARTS = 8
 
@@ -67,6 +73,38 @@ def configurations(
     }
 
 
+def sparse_fit_time(x: torch.Tensor, y: torch.Tensor, num_inducing: int, **options) -> float:
+    """Wall time of one sparse fit, construction and final full-data ELBO included."""
+    return timed(lambda: fit_gp(SparseControlAffineGP(x, y, num_inducing=num_inducing), **options))
+
+
+def sparse_step_times(
+    sizes: list[int], inducing: list[int], iterations: int, batch_size: int, repeats: int
+) -> None:
+    r"""Print the median time per minibatch Adam step of sparse fits, for each N and M.
+
+    A step's time is :math:`(t(2K) - t(K)) / K` for fits of :math:`K` and :math:`2K` steps, which
+    removes the construction and the final full-data ELBO (which do grow with N).
+    """
+    header = f"{'N':>7} | {'M':>5} | {'batch':>5} | {'median ms / step':>16}"
+    print(header)
+    print("-" * len(header))
+    for num_data in sizes:
+        x, y = make_data(num_data, seed=num_data)
+        for num_inducing in inducing:
+            options = {"batch_size": batch_size, "progress": False}
+            samples = [
+                (
+                    sparse_fit_time(x, y, num_inducing, iterations=2 * iterations, **options)
+                    - sparse_fit_time(x, y, num_inducing, iterations=iterations, **options)
+                )
+                / iterations
+                for _ in range(repeats)
+            ]
+            per_step_ms = 1e3 * statistics.median(samples)
+            print(f"{num_data:>7} | {num_inducing:>5} | {batch_size:>5} | {per_step_ms:>16.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -79,7 +117,18 @@ def main() -> None:
     parser.add_argument(
         "--skip-naive-above", type=int, default=1000, help="skip naive batching above this N"
     )
+    parser.add_argument("--sparse", type=int, nargs="+", metavar="M", help="time sparse fits")
+    parser.add_argument("--batch-size", type=int, default=256, help="sparse minibatch size")
     args = parser.parse_args()
+    if args.sparse:
+        torch.set_num_threads(args.threads)
+        with threadpool_limits(limits=args.threads):
+            print(f"threads={args.threads} load average at start={os.getloadavg()[0]:.1f}")
+            sparse_step_times(
+                args.sizes, args.sparse, args.iterations, args.batch_size, args.repeats
+            )
+            print(f"load average at end={os.getloadavg()[0]:.1f}")
+        return
     sizes = sorted(set(args.sizes) | ({4000} if args.large else set()))
 
     torch.set_num_threads(args.threads)
