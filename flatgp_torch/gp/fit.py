@@ -1,6 +1,6 @@
-r"""The marginal-likelihood fit of a GP's hyperparameters, with batched restarts.
+r"""The fit of a GP's hyperparameters, with batched restarts.
 
-:func:`fit_gp` maximises the exact log marginal likelihood per data point,
+For an exact GP :func:`fit_gp` maximises the exact log marginal likelihood per data point,
 
 .. math::
 
@@ -9,7 +9,9 @@ r"""The marginal-likelihood fit of a GP's hyperparameters, with batched restarts
     \qquad K_\theta = k_\theta(X, X) + \sigma_\eta^2 I,
 
 (plus the log densities of any hyperparameter priors, divided by :math:`N`), always by an
-exact Cholesky factorisation of :math:`K_\theta` up to ``max_cholesky_size`` points.
+exact Cholesky factorisation of :math:`K_\theta` up to ``max_cholesky_size`` points; for a
+:class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP` the evidence lower bound per data
+point, on minibatches (:mod:`~flatgp_torch.gp.objectives`).
 """
 
 from __future__ import annotations
@@ -42,9 +44,10 @@ ModelT = TypeVar("ModelT", bound=gpytorch.models.ExactGP | SparseControlAffineGP
 class FitRecord:
     """What :func:`fit_gp` did.
 
-    :ivar loss_history: ``(R, iterations)`` negative log marginal likelihood per data point of
-        each restart, evaluated before each optimiser step.
-    :ivar final_loss: ``(R,)`` the same after the last step.
+    :ivar loss_history: ``(R, iterations)`` loss per data point of each restart, evaluated before
+        each optimiser step: the negative log marginal likelihood of an exact GP, the minibatch
+        estimate of the negative ELBO of a sparse one.
+    :ivar final_loss: ``(R,)`` the loss after the last step (a sparse GP's on all the data).
     :ivar best: index of the restart with the lowest ``final_loss`` (the one returned).
     :ivar batch_sizes: number of restarts trained together in each batched model, in order.
     :ivar steps: optimiser steps of each restart; fewer than ``iterations`` when its
