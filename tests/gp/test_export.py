@@ -111,7 +111,8 @@ def test_unsupported_models_are_refused(tmp_path, rng):
 
 
 def test_fitted_control_affine_gp_matches_gpytorch(tmp_path, rng):
-    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.fit import fit_gp
+    from flatgp_torch.gp.model import ControlAffineGP
 
     x = rng.uniform(-2, 2, (80, 3))
     y = np.sin(x[:, 0]) + (1.5 + np.cos(x[:, 1])) * x[:, 2] + 0.05 * rng.standard_normal(80)
@@ -123,7 +124,7 @@ def test_fitted_control_affine_gp_matches_gpytorch(tmp_path, rng):
 def test_float32_model_is_exported_in_float64(tmp_path, rng):
     import copy
 
-    from flatgp_torch.gp.models import ControlAffineGP
+    from flatgp_torch.gp.model import ControlAffineGP
 
     x = rng.uniform(-2, 2, (50, 3))
     y = np.sin(x[:, 0]) + x[:, 2]
@@ -133,3 +134,16 @@ def test_float32_model_is_exported_in_float64(tmp_path, rng):
     posterior = load_posterior(export_posterior(model, tmp_path / "p.safetensors"))
     assert posterior.metadata["num_train"] == 50
     assert_matches_gpytorch(copy.deepcopy(model).double(), posterior, rng)
+
+
+def test_the_default_size_limit_is_the_shared_max_cholesky_size(tmp_path) -> None:
+    from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
+    from flatgp_torch.gp.model import ControlAffineGP
+
+    rng = np.random.default_rng(11)
+    x = torch.from_numpy(rng.uniform(-1, 1, (MAX_CHOLESKY_SIZE + 1, 3)))
+    model = ControlAffineGP(x, x[:, 0].clone())
+    message = f"more than max_cholesky_size={MAX_CHOLESKY_SIZE}"
+    with pytest.raises(ValueError, match=message):
+        export_posterior(model, tmp_path / "p.safetensors")
+    assert not (tmp_path / "p.safetensors").exists()
