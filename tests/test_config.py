@@ -11,6 +11,7 @@ import yaml
 
 from flatgp_torch import config as cfg
 from flatgp_torch.pipelines.components import build_components
+from flatgp_torch.strict_yaml import load_strict
 from flatgp_torch.systems import make_system
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -140,7 +141,7 @@ def test_paper_config_states_the_paper_values() -> None:
         ),
         (
             {"evaluation": {"seeds": [0, 0]}},
-            "evaluation.seeds: must be a non-empty list of distinct integers >= 0, got [0, 0]",
+            "evaluation.seeds: must be a non-empty list of distinct integers in [0, 2^63), got [0, 0]",
         ),
         (
             {"evaluation": {"omegas": [1]}},
@@ -169,7 +170,7 @@ def test_invalid_values_name_the_dotted_key(raw: dict, expected: str) -> None:
 def test_yaml12_exponent_floats_are_numbers() -> None:
     # PyYAML (YAML 1.1) reads 1e-3 as a string; the schema accepts it as the float it means.
     assert yaml.safe_load("lr: 1e-3")["lr"] == "1e-3"
-    assert cfg.from_dict(yaml.safe_load("gp: {lr: 1e-3}")).gp.lr == 1e-3
+    assert cfg.from_dict(load_strict("gp: {lr: 1e-3}")).gp.lr == 1e-3
 
 
 def test_overrides_are_yaml_scalars_never_code() -> None:
@@ -202,8 +203,8 @@ def test_overrides_set_nested_and_list_entries() -> None:
         ("gp.iterations", "--set: expected dotted.key=value, got 'gp.iterations'"),
         ("gp..lr=1", "--set: expected dotted.key=value, got 'gp..lr=1'"),
         ("controllers.7.name=socp", "controllers.7: no list entry '7' (length 1)"),
-        ("gp.lr.value=1", "gp.lr: cannot set a key inside a scalar value"),
-        ("gp.lr=[1", "gp.lr: --set value '[1': "),
+        ("gp.lr.value=1", "gp.lr: cannot set key 'value' inside the scalar value 0.1 (float)"),
+        ("gp.lr=[1", "gp.lr: --set value '[1' (line 1, column 3): "),
     ],
 )
 def test_malformed_overrides(override: str, expected: str) -> None:

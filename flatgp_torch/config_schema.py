@@ -1,0 +1,390 @@
+r"""The config schema: one frozen dataclass per section, defaults from their single owners.
+
+Filter defaults come from :class:`~flatgp_torch.control.settings.FilterSettings`, GP defaults
+from :mod:`flatgp_torch.gp.defaults`. Each ``__post_init__`` holds the cross-field rules of its
+section (timing, Nyquist rate, seeds, bounds, output path) and raises :class:`ConfigError` with
+a key relative to the section; :func:`flatgp_torch.schema.build` prefixes the path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import PurePosixPath, PureWindowsPath
+from typing import Literal
+
+from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
+from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
+from flatgp_torch.schema import (
+    ALL_POSITIVE,
+    NON_EMPTY,
+    POSITIVE,
+    SchemaError,
+    at_least,
+    check,
+)
+
+__all__ = [
+    "SEED_LIMIT",
+    "ConfigError",
+    "ControllerConfig",
+    "EkfConfig",
+    "EvaluationConfig",
+    "ExperimentConfig",
+    "GpConfig",
+    "KernelConfig",
+    "LqrConfig",
+    "OutputConfig",
+    "ReferenceConfig",
+    "ScenarioConfig",
+    "SensorConfig",
+    "SystemConfig",
+    "TrainingConfig",
+    "default_controllers",
+]
+
+
+class ConfigError(SchemaError):
+    """An invalid configuration; the message is one line naming the dotted key path."""
+
+
+#: Seeds must lie in ``[0, SEED_LIMIT)``: the int64 range that numpy's ``default_rng``, torch's
+#: ``manual_seed`` and the int64 columns of the results all accept.
+SEED_LIMIT = 2**63
+
+_SEED = check("in [0, 2^63)", lambda v: 0 <= v < SEED_LIMIT)
+_SEEDS = check(
+    "a non-empty list of distinct integers in [0, 2^63)",
+    lambda v: len(v) > 0 and min(v) >= 0 and max(v) < SEED_LIMIT and len(set(v)) == len(v),
+)
+_DISTINCT = check(
+    "a non-empty list of distinct entries", lambda v: len(v) > 0 and len(set(v)) == len(v)
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# schema
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SystemConfig:
+    """The plant: ``systems.make_system(name, params, variant=...)`` for both parameter sets.
+
+    ``true_params`` parameterise the simulated plant, ``nominal_params`` the prior model used
+    by the nominal LQR, the GP's prior mean and the robust baseline; an empty mapping means the
+    system's own defaults for that variant.
+    """
+
+    name: str = "quadrotor_1d"
+    true_params: Mapping[str, float] = field(default_factory=dict)
+    nominal_params: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Measurement model ``sensors.make_sensor(kind, ...)`` on the flat state ``s = [z, v]``.
+
+    ``noise_std`` is one standard deviation per measured channel; ``indices`` (kind
+    ``flat_state`` only) selects the measured entries of ``s`` (``null``: the whole flat state
+    ``z``, entries ``0 .. n-1``); ``dropout`` is the probability that a sample is lost (NaN).
+    The defaults are the paper's quadrotor sensor: position, velocity and acceleration with
+    standard deviations 0.005, 0.01, 0.05.
+    """
+
+    kind: str = "flat_state"
+    noise_std: tuple[float, ...] = field(default=(0.005, 0.01, 0.05), metadata=ALL_POSITIVE)
+    indices: tuple[int, ...] | None = None
+    dropout: float = field(default=0.0, metadata=check("in [0, 1)", lambda v: 0 <= v < 1))
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    r"""Flat-state EKF: white noise of intensity ``process_noise`` drives :math:`\dot v`.
+
+    ``smooth`` uses the RTS-smoothed training targets; ``nominal_input`` feeds the nominal
+    model's flat input to the prediction, so the filter tracks only the model error.
+    """
+
+    process_noise: float = field(default=100.0, metadata=POSITIVE)
+    smooth: bool = True
+    nominal_input: bool = False
+
+
+@dataclass(frozen=True)
+class LqrConfig:
+    r"""Weights of the integrator-chain LQR :math:`\dot e = A e + B v`; ``Q`` is its diagonal.
+
+    The same design gives the CLF :math:`V(e) = e^\top P e` (CARE solution) of every controller.
+    """
+
+    Q: tuple[float, ...] = field(default=(20.0, 15.0, 5.0), metadata=ALL_POSITIVE)
+    R: float = field(default=0.1, metadata=POSITIVE)
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """A reference trajectory, ``references.make_reference({"kind", "amplitude", "omega"})``."""
+
+    kind: str = "t_sin"
+    amplitude: float = 1.0
+    omega: float = field(default=1.0, metadata=POSITIVE)
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Training-data collection: the nominal LQR tracks ``reference`` for ``duration`` s.
+
+    The plant is integrated at ``sim_dt`` and the controller and sensors run at ``control_dt``
+    (an integer multiple), giving :attr:`num_samples` estimated samples (one per control step
+    after the first). The last :attr:`num_held_out` of them, a contiguous block at the end of
+    the run, are held out to measure the GP's accuracy away from its data; ``num_points``
+    evenly spaced samples of the run before that block train the GP.
+    """
+
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    duration: float = field(default=6.25, metadata=POSITIVE)
+    control_dt: float = field(default=0.01, metadata=POSITIVE)
+    sim_dt: float = field(default=0.001, metadata=POSITIVE)
+    num_points: int = field(default=250, metadata=at_least(2))
+    held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
+    seed: int = field(default=0, metadata=_SEED)
+
+    @property
+    def num_samples(self) -> int:
+        """Estimated samples of the training run: one per control step after the first."""
+        return round(self.duration / self.control_dt) - 1
+
+    @property
+    def num_held_out(self) -> int:
+        """Length of the held-out block at the end of the run: ``round(held_out_fraction *
+        num_samples)``, at least one sample."""
+        return max(1, round(self.held_out_fraction * self.num_samples))
+
+    def __post_init__(self) -> None:
+        _check_timing(self.duration, self.control_dt, self.sim_dt)
+        _check_below_nyquist("reference.omega", self.reference.omega, self.control_dt)
+        available = self.num_samples - self.num_held_out
+        if self.num_points > available:
+            raise ConfigError(
+                "num_points",
+                f"must be <= the {available} samples before the held-out block (the last"
+                f" {self.num_held_out} of {self.num_samples}), got {self.num_points}",
+            )
+
+
+def _is_multiple(total: float, step: float) -> bool:
+    ratio = total / step
+    return ratio >= 1 and math.isclose(ratio, round(ratio), rel_tol=0, abs_tol=1e-9)
+
+
+def _check_timing(duration: float, control_dt: float, sim_dt: float) -> None:
+    """``control_dt`` an integer multiple of ``sim_dt``, ``duration`` one of ``control_dt``."""
+    if not _is_multiple(control_dt, sim_dt):
+        raise ConfigError(
+            "sim_dt", f"control_dt = {control_dt} must be an integer multiple of sim_dt = {sim_dt}"
+        )
+    if not _is_multiple(duration, control_dt):
+        raise ConfigError(
+            "duration",
+            f"{duration} s must be an integer multiple of control_dt = {control_dt} s",
+        )
+
+
+def _check_below_nyquist(key: str, omega: float, control_dt: float) -> None:
+    r"""A reference frequency :math:`\omega < \pi / \Delta t` (rad/s), the Nyquist rate of the
+    controller's sampling; a faster reference is aliased, not tracked."""
+    nyquist = math.pi / control_dt
+    if not omega < nyquist:
+        raise ConfigError(
+            key,
+            f"omega = {omega} rad/s is not below the Nyquist rate pi / control_dt = {nyquist:.6g}"
+            " rad/s",
+        )
+
+
+@dataclass(frozen=True)
+class KernelConfig:
+    r"""One block of the control-affine kernel (10): ``ScaleKernel(RBF | Matern(nu))``.
+
+    ``ard`` gives one lengthscale per flat-state coordinate. ``min_lengthscale`` bounds every
+    lengthscale of the block below, :math:`\ell_d \ge \ell_{\min}` (``null``: the library's
+    bound, ``models.LENGTHSCALE_LOWER_BOUND`` = 1e-4, which also applies to smaller values), e.g.
+    to keep the :math:`\beta` block from fitting the estimation noise of the targets.
+    """
+
+    kind: Literal["rbf", "matern"] = "rbf"
+    nu: Literal[0.5, 1.5, 2.5] = 2.5
+    ard: bool = True
+    min_lengthscale: float | None = field(
+        default=None, metadata=check("> 0 or null", lambda v: v is None or v > 0)
+    )
+
+
+@dataclass(frozen=True)
+class GpConfig:
+    r"""The control-affine GP and its exact marginal-likelihood fit.
+
+    With ``nominal_mean`` the prior mean is the nominal model,
+    :math:`\hat\alpha(z) + \hat\beta(z) u`, so the GP learns only the residual.
+    ``restarts`` differently initialised copies are trained as one batch; the best by final
+    marginal likelihood is kept. The default fit is L-BFGS (``lr`` is its step length); the
+    comparison with Adam is in ``docs/experiments.md``. Exact Cholesky is used up to
+    ``max_cholesky_size`` points (default :data:`flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`).
+    The fit runs on ``threads`` torch/BLAS threads.
+    """
+
+    alpha_kernel: KernelConfig = field(default_factory=KernelConfig)
+    beta_kernel: KernelConfig = field(default_factory=KernelConfig)
+    nominal_mean: bool = True
+    iterations: int = field(default=100, metadata=at_least(1))
+    lr: float = field(default=1.0, metadata=POSITIVE)
+    restarts: int = field(default=4, metadata=at_least(1))
+    optimizer: Literal["adam", "lbfgs"] = "lbfgs"
+    dtype: Literal["float64", "float32"] = "float64"
+    max_cholesky_size: int = field(default=MAX_CHOLESKY_SIZE, metadata=at_least(1))
+    threads: int = field(default=1, metadata=at_least(1))
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """A controller to evaluate: ``control.make_controller(name, **params)``.
+
+    ``name`` and ``params`` are checked against the controller registry when the evaluation is
+    prepared (:meth:`flatgp_torch.pipelines.components.Components.controller`).
+
+    ``label`` names it in the results (default: ``name``), so one controller can appear twice
+    with different parameters, e.g. the SOCP solved exactly and by cvxpy/Clarabel. ``seeds``,
+    when set, restricts it to those evaluation seeds (a timing-only entry).
+    """
+
+    name: str
+    label: str = ""
+    params: Mapping[str, float | str | bool] = field(default_factory=dict)
+    seeds: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
+
+
+def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
+    """The paper's comparison: the four baselines, the SOCP filter solved exactly and, for the
+    one evaluation seed ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
+
+    The SOCP parameters are the defaults of :class:`~flatgp_torch.control.settings.FilterSettings`.
+    """
+    settings = FilterSettings()
+    shared = {"beta_half": settings.beta_half, "rho": settings.rho}
+    clarabel = next(method for method in FILTER_METHODS if method != settings.method)
+    return (
+        ControllerConfig("nominal_lqr"),
+        ControllerConfig("closed_form"),
+        ControllerConfig("constrained_qp"),
+        ControllerConfig("robust_lqr"),
+        ControllerConfig("socp", params={**shared, "method": settings.method}),
+        ControllerConfig(
+            "socp",
+            label=f"socp_{clarabel}",
+            params={**shared, "method": clarabel},
+            seeds=(timing_seed,),
+        ),
+    )
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """A family of evaluation references: one ``kind``/``amplitude`` per ``omegas`` entry."""
+
+    kind: str = "t_sin"
+    amplitude: float = 0.2
+    omegas: tuple[float, ...] = field(default=(0.3, 0.5, 0.7, 0.9), metadata=ALL_POSITIVE)
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    r"""The evaluation grid: controller x scenario x omega x bounds x seed x state feedback.
+
+    ``input_bounds`` lists the settings: ``null`` (unconstrained) or ``[u_min, u_max]``; the
+    default constrained setting is the paper's :math:`|u| \le 15` on the quadrotor's commanded
+    pitch, read as degrees (:math:`\pm 0.2618` rad; 15 rad is no pitch command).
+    ``state_feedback`` ``"ekf"`` closes the loop through sensors and the EKF, ``"true"`` feeds
+    the true flat state (the paper's setting; noise-free, hence run for the first seed only).
+    """
+
+    scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
+    input_bounds: tuple[tuple[float, float] | None, ...] = field(
+        default=(None, (-math.radians(15.0), math.radians(15.0))), metadata=NON_EMPTY
+    )
+    duration: float = field(default=10.0, metadata=POSITIVE)
+    control_dt: float = field(default=0.01, metadata=POSITIVE)
+    sim_dt: float = field(default=0.001, metadata=POSITIVE)
+    seeds: tuple[int, ...] = field(default=(0, 1, 2), metadata=_SEEDS)
+    state_feedback: tuple[Literal["ekf", "true"], ...] = field(
+        default=("ekf", "true"), metadata=_DISTINCT
+    )
+
+    def __post_init__(self) -> None:
+        _check_timing(self.duration, self.control_dt, self.sim_dt)
+        for index, scenario in enumerate(self.scenarios):
+            for position, omega in enumerate(scenario.omegas):
+                _check_below_nyquist(f"scenarios.{index}.omegas.{position}", omega, self.control_dt)
+        for index, bounds in enumerate(self.input_bounds):
+            if bounds is not None and not bounds[0] < bounds[1]:
+                raise ConfigError(
+                    f"input_bounds.{index}", f"needs u_min < u_max, got {list(bounds)}"
+                )
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """Run directories go to ``<runs_root>/<name>/<timestamp>/``; ``name`` defaults to the
+    config file's stem. ``name`` is a relative path inside ``runs_root``: no absolute path, no
+    ``..`` part."""
+
+    runs_root: str = "runs"
+    name: str = "experiment"
+
+    def __post_init__(self) -> None:
+        for flavour in (PurePosixPath, PureWindowsPath):
+            path = flavour(self.name)
+            if path.is_absolute() or path.anchor or ".." in path.parts:
+                raise ConfigError(
+                    "name", f"{self.name!r} must be a relative path inside runs_root (no '..')"
+                )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The whole experiment; see the module docstring for the sections.
+
+    ``controllers`` left out (``None``) is :func:`default_controllers` with the first evaluation
+    seed as its timing seed; after construction it is always a tuple.
+    """
+
+    system: SystemConfig = field(default_factory=SystemConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    ekf: EkfConfig = field(default_factory=EkfConfig)
+    lqr: LqrConfig = field(default_factory=LqrConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    gp: GpConfig = field(default_factory=GpConfig)
+    controllers: tuple[ControllerConfig, ...] | None = field(default=None, metadata=NON_EMPTY)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self) -> None:
+        if self.controllers is None:
+            timing_seed = self.evaluation.seeds[0]
+            object.__setattr__(self, "controllers", default_controllers(timing_seed))
+        labels = [controller.label for controller in self.controllers]
+        duplicates = sorted({label for label in labels if labels.count(label) > 1})
+        if duplicates:
+            raise ConfigError("controllers", f"duplicate controller labels {duplicates}")
+        for index, controller in enumerate(self.controllers):
+            extra = sorted(set(controller.seeds or ()) - set(self.evaluation.seeds))
+            if extra:
+                raise ConfigError(
+                    f"controllers.{index}.seeds",
+                    f"{extra} not among evaluation.seeds {list(self.evaluation.seeds)}",
+                )
