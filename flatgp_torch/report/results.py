@@ -1,9 +1,15 @@
-r"""The results files of an evaluation run: the row schema, its validation, results.json / .csv.
+r"""The results files of an evaluation run: the typed row :class:`ResultRow`, results.json / .csv.
 
 A *row* summarises one closed-loop run: one controller on one scenario (reference
 :math:`y_{ref} = A\,t\sin(\omega t)`, with or without input bounds) for one noise seed and one
 state-feedback setting (``"ekf"``: sensors and the EKF in the loop; ``"true"``: the true flat
-state, the paper's setting). :data:`ROW_KEYS` lists its keys; :func:`validate_rows` checks them.
+state, the paper's setting). A row is built and validated once, by :func:`make_row` (or
+:func:`flatgp_torch.schema.build`), with the one schema mechanism of :mod:`flatgp_torch.schema`;
+:data:`ROW_KEYS` lists its fields in the column order of results.csv.
+
+Schema 2 adds the optional fields ``training_seed``, ``sweep`` (mapping of swept config keys to
+their values), ``slack_active_rate``, ``total_variation_u`` and ``rms_delta_u`` to the fields
+of schema 1, which :func:`read_results` still reads (the new fields are then ``None``).
 """
 
 from __future__ import annotations
@@ -11,22 +17,25 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
-import numbers
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-
-import numpy as np
+from typing import Any, Literal
 
 from flatgp_torch.atomic import atomic_write_text
+from flatgp_torch.schema import NON_NEGATIVE, SchemaError, build, check, join, to_data
 
 __all__ = [
+    "READABLE_SCHEMAS",
     "RESULTS_SCHEMA",
     "ROW_KEYS",
     "STATE_FEEDBACK",
     "Bounds",
+    "ResultRow",
     "Scenario",
     "check_bounds",
+    "make_row",
+    "parse_rows",
     "read_results",
     "row_bounds",
     "scenario_key",
@@ -34,149 +43,141 @@ __all__ = [
     "write_results",
 ]
 
-RESULTS_SCHEMA = 1
+RESULTS_SCHEMA = 2
+#: Schema versions :func:`read_results` reads.
+READABLE_SCHEMAS = (1, 2)
 STATE_FEEDBACK = ("ekf", "true")
 
 Bounds = tuple[float | None, float | None]  # (u_min, u_max); None: no bound on that side
 Scenario = tuple[float, float]  # (amplitude, omega) of the reference
 
-# Value kinds of the row keys, in the column order of results.csv.
-_ROW_KINDS: dict[str, str] = {
-    "controller": "name",
-    "constrained": "bool",
-    "u_min": "bound",
-    "u_max": "bound",
-    "omega": "float",
-    "amplitude": "float",
-    "seed": "int",
-    "state_feedback": "feedback",
-    "mean_abs_error": "nonneg",
-    "rms_error": "nonneg",
-    "max_abs_error": "nonneg",
-    "step_time_median_s": "nonneg",
-    "step_time_mean_s": "nonneg",
-    "step_time_std_s": "nonneg",
-    "step_time_p99_s": "nonneg",
-    "fallbacks": "count",
-    "clf_condition_rate": "rate",
-    "saturation_rate": "rate",
-}
-ROW_KEYS: tuple[str, ...] = tuple(_ROW_KINDS)
-
-_KIND_DESCRIPTIONS = {
-    "name": "a non-empty str",
-    "bool": "a bool",
-    "bound": "a finite float or None",
-    "float": "a finite float",
-    "nonneg": "a finite float >= 0",
-    "rate": "a float in [0, 1]",
-    "int": "an int",
-    "count": "an int >= 0",
-    "feedback": "'ekf' or 'true'",
-}
-
-
-class _InvalidValue(Exception):
-    pass
-
-
-def _real(value: object) -> float:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise _InvalidValue
-    number = float(value)
-    if not math.isfinite(number):
-        raise _InvalidValue
-    return number
-
-
-def _coerce(kind: str, value: object) -> object:
-    """Return ``value`` as the plain Python type of ``kind``; raise ``_InvalidValue`` if it is not one."""
-    if kind == "name":
-        if not isinstance(value, str) or not value:
-            raise _InvalidValue
-        return value
-    if kind == "feedback":
-        if value not in STATE_FEEDBACK:
-            raise _InvalidValue
-        return str(value)
-    if kind == "bool":
-        if not isinstance(value, (bool, np.bool_)):
-            raise _InvalidValue
-        return bool(value)
-    if kind in ("int", "count"):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-            raise _InvalidValue
-        if kind == "count" and value < 0:
-            raise _InvalidValue
-        return int(value)
-    if kind == "bound":
-        return None if value is None else _real(value)
-    number = _real(value)
-    if (kind == "nonneg" and number < 0) or (kind == "rate" and not 0.0 <= number <= 1.0):
-        raise _InvalidValue
-    return number
+_RATE = check("in [0, 1]", lambda value: value is None or 0.0 <= value <= 1.0)
+_OPTIONAL_NON_NEGATIVE = check(">= 0", lambda value: value is None or value >= 0)
 
 
 def check_bounds(where: str, constrained: bool, u_min: float | None, u_max: float | None) -> None:
-    """Raise ``ValueError`` (prefixed by ``where``) unless the bounds agree with ``constrained``.
+    """Raise :class:`~flatgp_torch.schema.SchemaError` (a ``ValueError``, key ``where``) unless
+    the bounds agree with ``constrained``.
 
     A constrained run has at least one bound and ``u_min < u_max`` when both are set; an
     unconstrained run has neither.
     """
     if not constrained:
         if u_min is not None or u_max is not None:
-            raise ValueError(f"{where}: constrained is False but u_min/u_max are set")
+            raise SchemaError(where, "constrained is False but u_min/u_max are set")
     elif u_min is None and u_max is None:
-        raise ValueError(f"{where}: constrained is True but u_min and u_max are both None")
+        raise SchemaError(where, "constrained is True but u_min and u_max are both None")
     elif u_min is not None and u_max is not None and not u_min < u_max:
-        raise ValueError(f"{where}['u_min']: {u_min} is not below u_max = {u_max}")
+        raise SchemaError(join(where, "u_min"), f"{u_min} is not below u_max = {u_max}")
+
+
+@dataclass(frozen=True)
+class ResultRow:
+    r"""One closed-loop run and its metrics (errors in the flat output's unit, times in s).
+
+    Attributes:
+        controller: the controller's label; ``constrained``, ``u_min``, ``u_max``: its input
+            bounds (``None``: no bound on that side); ``omega`` [rad/s], ``amplitude``: the
+            reference; ``seed``: the noise seed; ``state_feedback``: ``"ekf"`` or ``"true"``.
+        mean_abs_error, rms_error, max_abs_error: of :math:`y - y_{ref}`.
+        step_time_*: the controller's decision time per step.
+        fallbacks: steps on which the filter fell back to its safe input.
+        clf_condition_rate: share of steps meeting the CLF decrease condition.
+        saturation_rate: share of steps with the input on a bound.
+        training_seed: seed of the training run of the posterior (schema 2).
+        sweep: swept config keys and their values of this run (schema 2).
+        slack_active_rate: share of steps with a positive CLF slack (schema 2).
+        total_variation_u: :math:`\sum_k |u_{k+1} - u_k|` (schema 2).
+        rms_delta_u: :math:`\sqrt{\mathrm{mean}_k (u_{k+1} - u_k)^2}` (schema 2).
+    """
+
+    controller: str
+    constrained: bool
+    u_min: float | None
+    u_max: float | None
+    omega: float
+    amplitude: float
+    seed: int
+    state_feedback: Literal["ekf", "true"]
+    mean_abs_error: float = field(metadata=NON_NEGATIVE)
+    rms_error: float = field(metadata=NON_NEGATIVE)
+    max_abs_error: float = field(metadata=NON_NEGATIVE)
+    step_time_median_s: float = field(metadata=NON_NEGATIVE)
+    step_time_mean_s: float = field(metadata=NON_NEGATIVE)
+    step_time_std_s: float = field(metadata=NON_NEGATIVE)
+    step_time_p99_s: float = field(metadata=NON_NEGATIVE)
+    fallbacks: int = field(metadata=NON_NEGATIVE)
+    clf_condition_rate: float = field(metadata=_RATE)
+    saturation_rate: float = field(metadata=_RATE)
+    training_seed: int | None = field(default=None, metadata=_OPTIONAL_NON_NEGATIVE)
+    sweep: Mapping[str, Any] | None = None
+    slack_active_rate: float | None = field(default=None, metadata=_RATE)
+    total_variation_u: float | None = field(default=None, metadata=_OPTIONAL_NON_NEGATIVE)
+    rms_delta_u: float | None = field(default=None, metadata=_OPTIONAL_NON_NEGATIVE)
+
+    def __post_init__(self) -> None:
+        check_bounds("", self.constrained, self.u_min, self.u_max)
+
+    @property
+    def bounds(self) -> Bounds | None:
+        """``(u_min, u_max)`` of a constrained row, ``None`` for an unconstrained one."""
+        return (self.u_min, self.u_max) if self.constrained else None
+
+    @property
+    def scenario(self) -> tuple[str, Bounds | None, float, float]:
+        """``(state_feedback, bounds, amplitude, omega)``: the run apart from controller and seed."""
+        return (self.state_feedback, self.bounds, self.amplitude, self.omega)
+
+
+ROW_KEYS: tuple[str, ...] = tuple(f.name for f in fields(ResultRow))
+
+
+def make_row(values: Mapping[str, object], where: str = "row") -> ResultRow:
+    """Build and validate one row from its values (numpy scalars become plain Python numbers).
+
+    Raises:
+        SchemaError: naming ``where`` and the key, for a missing or unknown key, a value of the
+            wrong type or range, or bounds inconsistent with ``constrained``.
+    """
+    return build(ResultRow, values, where)
 
 
 def row_bounds(row: Mapping[str, object]) -> Bounds | None:
     """``(u_min, u_max)`` of a constrained row, ``None`` for an unconstrained one."""
-    return (row["u_min"], row["u_max"]) if row["constrained"] else None
+    return (row["u_min"], row["u_max"]) if row["constrained"] else None  # type: ignore[return-value]
 
 
 def scenario_key(row: Mapping[str, object]) -> tuple[str, Bounds | None, float, float]:
     """``(state_feedback, bounds, amplitude, omega)``: what a row's run was, apart from controller and seed."""
-    return (row["state_feedback"], row_bounds(row), row["amplitude"], row["omega"])
+    return (row["state_feedback"], row_bounds(row), row["amplitude"], row["omega"])  # type: ignore[return-value]
 
 
-def validate_rows(rows: Sequence[Mapping[str, object]]) -> list[dict[str, object]]:
-    """Check result rows and return them as plain-Python dicts with keys in :data:`ROW_KEYS` order.
+def parse_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[ResultRow]:
+    """Validate rows (mappings or :class:`ResultRow`) and check that no run appears twice.
 
-    Raises ``ValueError`` naming the row index and key for a missing or unknown key, a value of
-    the wrong type or range, bounds inconsistent with ``constrained``, or a duplicated run.
+    Raises:
+        SchemaError: naming ``rows.<index>`` and the key of the first problem.
     """
     if isinstance(rows, (str, bytes)) or not isinstance(rows, Sequence):
-        raise ValueError(f"rows: expected a list of dicts, got {type(rows).__name__}")
-    clean: list[dict[str, object]] = []
+        raise SchemaError("rows", f"expected a list of rows, got {type(rows).__name__}")
+    parsed: list[ResultRow] = []
     seen: dict[tuple[object, ...], int] = {}
-    for index, row in enumerate(rows):
-        if not isinstance(row, Mapping):
-            raise ValueError(f"rows[{index}]: expected a dict, got {type(row).__name__}")
-        unknown = sorted(set(row) - set(ROW_KEYS), key=str)
-        if unknown:
-            raise ValueError(f"rows[{index}]: unknown key {unknown[0]!r}")
-        out: dict[str, object] = {}
-        for key, kind in _ROW_KINDS.items():
-            if key not in row:
-                raise ValueError(f"rows[{index}]: missing key {key!r}")
-            try:
-                out[key] = _coerce(kind, row[key])
-            except _InvalidValue:
-                raise ValueError(
-                    f"rows[{index}][{key!r}]: expected {_KIND_DESCRIPTIONS[kind]}, got {row[key]!r}"
-                ) from None
-        check_bounds(f"rows[{index}]", out["constrained"], out["u_min"], out["u_max"])
-        identity = (*scenario_key(out), out["controller"], out["seed"])
+    for index, raw in enumerate(rows):
+        row = make_row(raw, f"rows.{index}") if not isinstance(raw, ResultRow) else raw
+        identity = (*row.scenario, row.controller, row.seed)
         if identity in seen:
-            raise ValueError(
-                f"rows[{index}]: duplicates rows[{seen[identity]}] (same controller, scenario, seed)"
+            raise SchemaError(
+                f"rows.{index}",
+                f"duplicates rows.{seen[identity]} (same controller, scenario, seed)",
             )
         seen[identity] = index
-        clean.append(out)
-    return clean
+        parsed.append(row)
+    return parsed
+
+
+def validate_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[dict[str, object]]:
+    """:func:`parse_rows` as plain-Python dicts with keys in :data:`ROW_KEYS` order."""
+    return [to_data(row) for row in parse_rows(rows)]
 
 
 def _csv_cell(value: object) -> str:
@@ -184,14 +185,17 @@ def _csv_cell(value: object) -> str:
         return ""
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, Mapping):
+        return json.dumps(value, sort_keys=True)
     return repr(value) if isinstance(value, float) else str(value)
 
 
-def write_results(run_dir: Path, rows: list[dict]) -> None:
-    """Write ``run_dir/results.json`` (``{"schema": 1, "rows": [...]}``) and ``results.csv``.
+def write_results(run_dir: Path, rows: Sequence[Mapping[str, object] | ResultRow]) -> None:
+    """Write ``run_dir/results.json`` (``{"schema": 2, "rows": [...]}``) and ``results.csv``.
 
     Both hold the same validated rows; the CSV has the columns of :data:`ROW_KEYS`, an empty
-    cell for ``None`` and ``true``/``false`` for booleans. Each file is written atomically.
+    cell for ``None``, ``true``/``false`` for booleans and JSON for a ``sweep`` mapping. Each
+    file is written atomically.
     """
     clean = validate_rows(rows)
     payload = {"schema": RESULTS_SCHEMA, "rows": clean}
@@ -207,12 +211,15 @@ def write_results(run_dir: Path, rows: list[dict]) -> None:
 
 
 def read_results(run_dir: Path) -> list[dict[str, object]]:
-    """Read and validate the rows of ``run_dir/results.json``."""
+    """Read and validate the rows of ``run_dir/results.json`` (schema 1 or 2)."""
     path = Path(run_dir) / "results.json"
     try:
         payload = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as error:
         raise ValueError(f"{path}: cannot read results ({error})") from None
-    if not isinstance(payload, dict) or payload.get("schema") != RESULTS_SCHEMA:
-        raise ValueError(f"{path}: expected a results file with schema {RESULTS_SCHEMA}")
-    return validate_rows(payload.get("rows", []))
+    if not isinstance(payload, dict) or payload.get("schema") not in READABLE_SCHEMAS:
+        raise ValueError(f"{path}: expected a results file with schema {READABLE_SCHEMAS}")
+    try:
+        return validate_rows(payload.get("rows", []))
+    except SchemaError as error:
+        raise ValueError(f"{path}: {error}") from None

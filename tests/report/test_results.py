@@ -20,9 +20,9 @@ def test_results_json_and_csv_round_trip(tmp_path: Path) -> None:
     rows[0]["mean_abs_error"] = np.float64(0.125)
     results.write_results(tmp_path, rows)
     payload = json.loads((tmp_path / "results.json").read_text())
-    assert payload["schema"] == 1
+    assert payload["schema"] == 2
     assert payload["rows"][0]["seed"] == 7 and payload["rows"][0]["mean_abs_error"] == 0.125
-    assert payload["rows"][1:] == rows[1:]
+    assert payload["rows"][1:] == [{**row, **NEW_FIELDS} for row in rows[1:]]
     assert results.read_results(tmp_path) == payload["rows"]
 
     with open(tmp_path / "results.csv", newline="") as handle:
@@ -46,30 +46,33 @@ def test_results_json_and_csv_round_trip(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("index", "change", "message"),
     [
-        (1, {"seed": 1.5}, r"rows\[1\]\['seed'\]: expected an int"),
-        (0, {"constrained": 1}, r"rows\[0\]\['constrained'\]: expected a bool"),
-        (0, {"omega": "0.3"}, r"rows\[0\]\['omega'\]: expected a finite float"),
-        (0, {"omega": math.nan}, r"rows\[0\]\['omega'\]"),
-        (0, {"state_feedback": "kf"}, r"rows\[0\]\['state_feedback'\]: expected 'ekf' or 'true'"),
+        (1, {"seed": 1.5}, r"rows\.1\.seed: expected an integer"),
+        (0, {"constrained": 1}, r"rows\.0\.constrained: expected true or false"),
+        (0, {"omega": "0.3"}, r"rows\.0\.omega: expected a finite number"),
+        (0, {"omega": math.nan}, r"rows\.0\.omega: expected a finite number"),
         (
             0,
-            {"clf_condition_rate": 1.5},
-            r"rows\[0\]\['clf_condition_rate'\]: expected a float in \[0, 1\]",
+            {"state_feedback": "kf"},
+            r"rows\.0\.state_feedback: expected one of \['ekf', 'true'\]",
         ),
-        (0, {"rms_error": -0.1}, r"rows\[0\]\['rms_error'\]: expected a finite float >= 0"),
-        (0, {"fallbacks": -1}, r"rows\[0\]\['fallbacks'\]: expected an int >= 0"),
-        (0, {"controller": ""}, r"rows\[0\]\['controller'\]"),
-        (0, {"solver": "x"}, r"rows\[0\]: unknown key 'solver'"),
-        (0, {"u_min": -15.0}, r"rows\[0\]: constrained is False but u_min/u_max are set"),
+        (0, {"clf_condition_rate": 1.5}, r"rows\.0\.clf_condition_rate: must be in \[0, 1\]"),
+        (0, {"rms_error": -0.1}, r"rows\.0\.rms_error: must be >= 0"),
+        (0, {"fallbacks": -1}, r"rows\.0\.fallbacks: must be >= 0"),
+        (0, {"fallbacks": True}, r"rows\.0\.fallbacks: expected an integer"),
+        (0, {"controller": ""}, r"rows\.0\.controller: expected a non-empty string"),
+        (0, {"solver": "x"}, r"rows\.0\.solver: unknown key 'solver'"),
+        (0, {"sweeps": {}}, r"rows\.0\.sweeps: unknown key 'sweeps' \(did you mean 'sweep'\?\)"),
+        (0, {"slack_active_rate": -0.5}, r"rows\.0\.slack_active_rate: must be in \[0, 1\]"),
+        (0, {"u_min": -15.0}, r"rows\.0: constrained is False but u_min/u_max are set"),
         (
             0,
             {"constrained": True},
-            r"rows\[0\]: constrained is True but u_min and u_max are both None",
+            r"rows\.0: constrained is True but u_min and u_max are both None",
         ),
         (
             0,
             {"constrained": True, "u_min": 1.0, "u_max": -1.0},
-            r"rows\[0\]\['u_min'\]: 1.0 is not below",
+            r"rows\.0\.u_min: 1.0 is not below",
         ),
     ],
 )
@@ -83,16 +86,48 @@ def test_invalid_rows_name_index_and_key(index: int, change: dict, message: str)
 def test_missing_key_and_duplicate_run_are_rejected(tmp_path: Path) -> None:
     row = make_row()
     del row["saturation_rate"]
-    with pytest.raises(ValueError, match=r"rows\[0\]: missing key 'saturation_rate'"):
+    with pytest.raises(
+        ValueError, match=r"rows\.0: missing required key\(s\) \['saturation_rate'\]"
+    ):
         results.write_results(tmp_path, [row])
-    with pytest.raises(ValueError, match=r"rows\[1\]: duplicates rows\[0\]"):
+    with pytest.raises(ValueError, match=r"rows\.1: duplicates rows\.0"):
         results.write_results(tmp_path, [make_row(), make_row(mean_abs_error=0.5)])
-    with pytest.raises(ValueError, match=r"rows\[0\]: expected a dict"):
+    with pytest.raises(ValueError, match=r"rows\.0: expected a mapping"):
         results.validate_rows([("controller", "socp")])
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_typed_row_is_validated_once_and_passes_through() -> None:
+    row = results.make_row(make_row(seed=np.int64(3), omega=np.float64(0.9)))
+    assert type(row.seed) is int and type(row.omega) is float
+    assert row.bounds is None and row.scenario == ("true", None, 0.2, 0.9)
+    assert results.parse_rows([row])[0] is row
+    assert results.validate_rows([row]) == [{**make_row(seed=3, omega=0.9), **NEW_FIELDS}]
+
+
+NEW_FIELDS = {
+    "training_seed": None,
+    "sweep": None,
+    "slack_active_rate": None,
+    "total_variation_u": None,
+    "rms_delta_u": None,
+}
+
+
+def test_schema_2_fields_round_trip_and_schema_1_files_are_read(tmp_path: Path) -> None:
+    swept = make_row(training_seed=4, sweep={"lqr.R": 0.5}, slack_active_rate=0.25)
+    results.write_results(tmp_path, [swept])
+    assert json.loads((tmp_path / "results.json").read_text())["schema"] == 2
+    (row,) = results.read_results(tmp_path)
+    assert row["sweep"] == {"lqr.R": 0.5} and row["training_seed"] == 4
+    with open(tmp_path / "results.csv", newline="") as handle:
+        assert json.loads(next(csv.DictReader(handle))["sweep"]) == {"lqr.R": 0.5}
+    version_1 = make_row()  # the schema-1 fields only
+    (tmp_path / "results.json").write_text(json.dumps({"schema": 1, "rows": [version_1]}))
+    assert results.read_results(tmp_path) == [{**version_1, **NEW_FIELDS}]
+
+
 def test_read_results_rejects_other_schema(tmp_path: Path) -> None:
-    (tmp_path / "results.json").write_text(json.dumps({"schema": 2, "rows": []}))
-    with pytest.raises(ValueError, match="schema 1"):
+    (tmp_path / "results.json").write_text(json.dumps({"schema": 3, "rows": []}))
+    with pytest.raises(ValueError, match=r"schema \(1, 2\)"):
         results.read_results(tmp_path)
