@@ -15,7 +15,9 @@ and version, the writer's library version, ``state_dim`` ``n``, ``num_inputs`` `
 ``num_train`` ``N``, the kernel spec tree, the mean spec, the likelihood, the Cholesky jitter,
 the user's metadata (``"user"``) and a SHA-256 checksum (``"sha256"``) of the rest of the header
 and of every tensor. :func:`write_posterior_file` and :func:`read_posterior_file` are the only
-code that knows this layout; both sides go through :class:`PosteriorFile`.
+code that knows this layout; both sides go through :class:`PosteriorFile` and the typed header
+:class:`PosteriorHeader` (validated by the one schema mechanism, :mod:`flatgp_torch.schema`).
+Every problem with a file is a :class:`PosteriorFileError` naming the file.
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ import hashlib
 import json
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import safetensors.numpy
@@ -36,6 +38,7 @@ from safetensors import SafetensorError
 from flatgp_torch._version import __version__
 from flatgp_torch.atomic import atomic_path
 from flatgp_torch.gp.np_kernels import StationaryKernel
+from flatgp_torch.schema import NON_EMPTY, NON_NEGATIVE, SchemaError, at_least, build, to_data
 
 __all__ = [
     "MEAN_KINDS",
@@ -43,6 +46,8 @@ __all__ = [
     "SCHEMA_VERSION",
     "MeanSpec",
     "PosteriorFile",
+    "PosteriorFileError",
+    "PosteriorHeader",
     "checksum",
     "read_posterior_file",
     "write_posterior_file",
@@ -57,6 +62,68 @@ MEAN_KINDS = ("zero", "constant", "affine")
 _HEADER_KEY = "flatgp_torch"
 _MEAN_CONSTANT = "mean.constant"
 _NOISE = "likelihood.noise"
+
+
+class PosteriorFileError(ValueError):
+    """A file that is not a readable posterior file of this version; the message names it."""
+
+
+@dataclass(frozen=True)
+class KernelHeader:
+    """The kernel spec tree: one :class:`StationaryKernel` spec for alpha, one per beta block."""
+
+    alpha: Mapping[str, Any]
+    beta: tuple[Mapping[str, Any], ...] = field(metadata=NON_EMPTY)
+    type: Literal["ControlAffineKernel"] = "ControlAffineKernel"
+
+
+@dataclass(frozen=True)
+class MeanHeader:
+    """The prior mean: its kind, the tensor of a constant, the system spec of an affine mean."""
+
+    kind: Literal["zero", "constant", "affine"]
+    constant: str | None = None
+    spec: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind == "constant" and self.constant is None:
+            raise SchemaError("constant", "a constant mean needs the name of its tensor")
+
+
+@dataclass(frozen=True)
+class LikelihoodHeader:
+    r"""The Gaussian likelihood; ``noise`` names the tensor holding :math:`\sigma^2`."""
+
+    noise: str
+    type: Literal["GaussianLikelihood"] = "GaussianLikelihood"
+
+
+@dataclass(frozen=True)
+class CholeskyHeader:
+    r"""The absolute jitter added to :math:`K + \sigma^2 I` before factorising it."""
+
+    jitter: float = field(metadata=NON_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class PosteriorHeader:
+    """The JSON header of a posterior file (key ``"flatgp_torch"`` of the safetensors metadata).
+
+    ``sha256`` covers every other header field and every tensor (:func:`checksum`).
+    """
+
+    schema: str
+    schema_version: int
+    library_version: str
+    state_dim: int = field(metadata=at_least(1))
+    num_inputs: int = field(metadata=at_least(1))
+    num_train: int = field(metadata=at_least(1))
+    kernel: KernelHeader
+    mean: MeanHeader
+    likelihood: LikelihoodHeader
+    cholesky: CholeskyHeader
+    user: Mapping[str, Any]
+    sha256: str = ""
 
 
 @dataclass(frozen=True)
@@ -141,12 +208,14 @@ def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) 
         "prior_mean_train": contents.prior_mean_train,
         _NOISE: np.array([contents.noise]),
     }
-    mean_header: dict[str, Any] = {"kind": contents.mean.kind}
-    if contents.mean.kind == "constant":
-        mean_header["constant"] = _MEAN_CONSTANT
+    kind = contents.mean.kind
+    if kind == "constant":
         tensors[_MEAN_CONSTANT] = np.array([contents.mean.constant])
-    elif contents.mean.kind == "affine":
-        mean_header["spec"] = contents.mean.system
+    mean = MeanHeader(
+        kind,
+        constant=_MEAN_CONSTANT if kind == "constant" else None,
+        spec=contents.mean.system if kind == "affine" else None,
+    )
     beta_specs = []
     for j, beta in enumerate(contents.beta_kernels):
         beta_spec, beta_tensors = beta.to_spec(f"beta_kernels.{j}")
@@ -157,22 +226,23 @@ def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) 
     tensors = {
         name: np.ascontiguousarray(value, dtype=np.float64) for name, value in tensors.items()
     }
-    header: dict[str, Any] = {
-        "schema": SCHEMA_NAME,
-        "schema_version": SCHEMA_VERSION,
-        "library_version": __version__,
-        "state_dim": contents.state_dim,
-        "num_inputs": contents.num_inputs,
-        "num_train": contents.num_train,
-        "kernel": {"type": "ControlAffineKernel", "alpha": alpha_spec, "beta": beta_specs},
-        "mean": mean_header,
-        "likelihood": {"type": "GaussianLikelihood", "noise": _NOISE},
-        "cholesky": {"jitter": contents.jitter},
-        "user": dict(contents.user_metadata),
-    }
-    header["sha256"] = checksum(header, tensors)
+    header = PosteriorHeader(
+        schema=SCHEMA_NAME,
+        schema_version=SCHEMA_VERSION,
+        library_version=__version__,
+        state_dim=contents.state_dim,
+        num_inputs=contents.num_inputs,
+        num_train=contents.num_train,
+        kernel=KernelHeader(alpha=alpha_spec, beta=tuple(beta_specs)),
+        mean=mean,
+        likelihood=LikelihoodHeader(noise=_NOISE),
+        cholesky=CholeskyHeader(jitter=contents.jitter),
+        user=dict(contents.user_metadata),
+    )
+    data = to_data(header)
+    data["sha256"] = checksum(data, tensors)
     with atomic_path(path) as tmp:
-        safetensors.numpy.save_file(tensors, tmp, metadata={_HEADER_KEY: json.dumps(header)})
+        safetensors.numpy.save_file(tensors, tmp, metadata={_HEADER_KEY: json.dumps(data)})
     return Path(path)
 
 
@@ -185,49 +255,50 @@ def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, di
     """
     file = Path(path)
     data = file.read_bytes()
-    header = _read_header(data, file)
+    raw = _read_header(data, file)
     try:
         tensors = safetensors.numpy.load(data)
     except SafetensorError as error:
-        raise ValueError(f"{file}: corrupt safetensors data ({error})") from None
-    if checksum(header, tensors) != header.get("sha256"):
-        raise ValueError(f"{file}: SHA-256 checksum mismatch, the file was modified or corrupted")
+        raise PosteriorFileError(f"{file}: corrupt safetensors data ({error})") from None
+    if checksum(raw, tensors) != raw.get("sha256"):
+        raise PosteriorFileError(
+            f"{file}: SHA-256 checksum mismatch, the file was modified or corrupted"
+        )
     try:
-        return _contents(header, tensors), header
+        return _contents(build(PosteriorHeader, raw, "header"), tensors), raw
     except (KeyError, TypeError, ValueError) as error:
-        raise ValueError(f"{file}: {error}") from None
+        raise PosteriorFileError(f"{file}: {error}") from None
 
 
 def _read_header(data: bytes, file: Path) -> dict[str, Any]:
-    """The flatgp_torch JSON header of safetensors ``data``, with its schema checked."""
+    """The flatgp_torch JSON header of safetensors ``data``, with its schema name and version
+    checked (the rest is checked by :class:`PosteriorHeader`)."""
     size = int.from_bytes(data[:8], "little") if len(data) >= 8 else -1
     if size < 0 or 8 + size > len(data):
-        raise ValueError(
+        raise PosteriorFileError(
             f"{file}: truncated file ({len(data)} bytes), no complete safetensors header"
         )
     try:
         header = json.loads(json.loads(data[8 : 8 + size])["__metadata__"][_HEADER_KEY])
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
-        raise ValueError(
+        raise PosteriorFileError(
             f"{file}: not a flatgp_torch posterior file (no {_HEADER_KEY!r} header)"
         ) from None
     if not isinstance(header, dict) or header.get("schema") != SCHEMA_NAME:
-        raise ValueError(
+        raise PosteriorFileError(
             f"{file}: not a flatgp_torch posterior file (schema is not {SCHEMA_NAME!r})"
         )
     if header.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(
+        raise PosteriorFileError(
             f"{file}: schema version {header.get('schema_version')!r} is not supported "
             f"(this library reads version {SCHEMA_VERSION})"
         )
     return header
 
 
-def _contents(header: Mapping[str, Any], tensors: Mapping[str, FloatArray]) -> PosteriorFile:
-    """Check the tensors against the header (shapes, finite float64, specs) and parse them."""
-    state_dim, num_inputs, num_train = (
-        int(header[key]) for key in ("state_dim", "num_inputs", "num_train")
-    )
+def _contents(header: PosteriorHeader, tensors: Mapping[str, FloatArray]) -> PosteriorFile:
+    """Check the tensors against the typed header (shapes, finite float64, specs), parse them."""
+    state_dim, num_inputs, num_train = header.state_dim, header.num_inputs, header.num_train
     expected = {
         "train_inputs": (num_train, state_dim + num_inputs),
         "weights": (num_train,),
@@ -243,20 +314,17 @@ def _contents(header: Mapping[str, Any], tensors: Mapping[str, FloatArray]) -> P
     factor = tensors["cholesky_factor"]
     if not np.all(np.diagonal(factor) > 0):
         raise ValueError("cholesky_factor has a non-positive diagonal")
-    alpha_kernel = StationaryKernel.from_spec(header["kernel"]["alpha"], tensors)
-    beta_kernels = tuple(
-        StationaryKernel.from_spec(spec, tensors) for spec in header["kernel"]["beta"]
-    )
+    alpha_kernel = StationaryKernel.from_spec(header.kernel.alpha, tensors)
+    beta_kernels = tuple(StationaryKernel.from_spec(spec, tensors) for spec in header.kernel.beta)
     if len(beta_kernels) not in (1, num_inputs):
         raise ValueError(f"{len(beta_kernels)} beta kernels for num_inputs={num_inputs}")
     for block in [alpha_kernel, *beta_kernels]:
         block.check_state_dim(state_dim)
-    mean_header = header["mean"]
-    kind = mean_header["kind"]
+    mean_header = header.mean
     mean = MeanSpec(
-        kind,
-        constant=_scalar(tensors, mean_header["constant"]) if kind == "constant" else 0.0,
-        system=mean_header["spec"] if kind == "affine" else None,
+        mean_header.kind,
+        constant=_scalar(tensors, mean_header.constant) if mean_header.constant else 0.0,
+        system=to_data(mean_header.spec) if mean_header.kind == "affine" else None,
     )
     return PosteriorFile(
         train_inputs=tensors["train_inputs"],
@@ -264,12 +332,12 @@ def _contents(header: Mapping[str, Any], tensors: Mapping[str, FloatArray]) -> P
         weights=tensors["weights"],
         cholesky_factor=factor,
         prior_mean_train=tensors["prior_mean_train"],
-        noise=_scalar(tensors, header["likelihood"]["noise"]),
+        noise=_scalar(tensors, header.likelihood.noise),
         alpha_kernel=alpha_kernel,
         beta_kernels=beta_kernels,
         mean=mean,
-        jitter=float(header["cholesky"]["jitter"]),
-        user_metadata=header["user"],
+        jitter=header.cholesky.jitter,
+        user_metadata=to_data(header.user),
     )
 
 

@@ -14,6 +14,7 @@ from flatgp_torch.gp.posterior_file import (
     SCHEMA_VERSION,
     MeanSpec,
     PosteriorFile,
+    PosteriorFileError,
     checksum,
     read_posterior_file,
     write_posterior_file,
@@ -84,7 +85,10 @@ def test_round_trip_preserves_every_field(tmp_path, mean, num_inputs):
 
 def test_unknown_mean_kind_is_refused(written):
     _rewrite(written, lambda header: {**header, "mean": {"kind": "linear"}})
-    with pytest.raises(ValueError, match=r"p\.safetensors: unknown prior mean kind 'linear'"):
+    with pytest.raises(
+        PosteriorFileError,
+        match=r"p\.safetensors: header\.mean\.kind: expected one of \['zero', 'constant', 'affine'\]",
+    ):
         read_posterior_file(written)
     with pytest.raises(ValueError, match="unknown prior mean kind 'linear'"):
         MeanSpec("linear")
