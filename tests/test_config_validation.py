@@ -56,6 +56,11 @@ def test_aliases_are_resolved(tmp_path: Path) -> None:
     assert loaded.gp.alpha_kernel == loaded.gp.beta_kernel == cfg.KernelConfig("matern", 1.5)
 
 
+def test_an_override_path_that_does_not_exist_yet_is_validated_as_data(tmp_path: Path) -> None:
+    message = _error(tmp_path, "", ("evaluation.seeds.0.x=1",))
+    assert message == "evaluation.seeds: expected a list, got {'0': {'x': 1}} (dict)"
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [
@@ -64,11 +69,6 @@ def test_aliases_are_resolved(tmp_path: Path) -> None:
         ("gp.alpha_kernel.min_lengthscale.x=1", "inside the scalar value None (NoneType)"),
     ],
 )
-def test_an_override_path_that_does_not_exist_yet_is_validated_as_data(tmp_path: Path) -> None:
-    message = _error(tmp_path, "", ("evaluation.seeds.0.x=1",))
-    assert message == "evaluation.seeds: expected a list, got {'0': {'x': 1}} (dict)"
-
-
 def test_overrides_through_scalars_and_null_are_refused(
     tmp_path: Path, override: str, message: str
 ) -> None:
