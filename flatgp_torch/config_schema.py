@@ -217,9 +217,7 @@ class KernelConfig:
     kind: Literal["rbf", "matern"] = "rbf"
     nu: Literal[0.5, 1.5, 2.5] = 2.5
     ard: bool = True
-    min_lengthscale: float | None = field(
-        default=None, metadata=check("> 0 or null", lambda v: v is None or v > 0)
-    )
+    min_lengthscale: float | None = field(default=None, metadata=POSITIVE)
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ The experiment config (:mod:`flatgp_torch.config`), the result rows
 (:mod:`flatgp_torch.gp.posterior_file`) are each a tree of frozen dataclasses. :func:`build`
 turns a mapping (YAML, JSON) into such a tree: every key must be a field (an unknown key is
 named with the nearest valid one), every value must match the field's annotation, and a field's
-:func:`check` metadata must hold. Cross-field rules live in the dataclass's ``__post_init__``
+:func:`check` metadata must hold for it (unless it is ``null`` where the annotation allows that). Cross-field rules live in the dataclass's ``__post_init__``
 and raise :class:`SchemaError` with a key relative to that dataclass; :func:`build` prefixes the
 path, so every error is one line naming the dotted key, e.g.
 ``controllers.4.params.rho: expected a number, string or boolean, got None (NoneType)``.
@@ -182,7 +182,7 @@ def build(cls: type[T], raw: Any, path: str = "") -> T:
             raise SchemaError(join(path, str(key)), unknown_message(str(key), fields))
         converted = _convert(hints[key], value, join(path, key))
         rule = fields[key].metadata.get("check")
-        if rule is not None and not rule[1](converted):
+        if rule is not None and converted is not None and not rule[1](converted):
             raise SchemaError(join(path, key), f"must be {rule[0]}, got {value!r}")
         kwargs[key] = converted
     missing = [

@@ -106,7 +106,7 @@ def test_paper_config_states_the_paper_values() -> None:
         ),
         (
             {"gp": {"beta_kernel": {"min_lengthscale": 0}}},
-            "gp.beta_kernel.min_lengthscale: must be > 0 or null, got 0",
+            "gp.beta_kernel.min_lengthscale: must be > 0, got 0",
         ),
         (
             {"gp": {"alpha_kernel": {"min_lengthscale": "wide"}}},

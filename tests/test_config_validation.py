@@ -153,3 +153,9 @@ def test_keys_read_by_each_stage() -> None:
     assert cfg.ignored_overrides("train", overrides) == []
     with pytest.raises(ValueError, match="unknown stage 'fit'"):
         cfg.keys_read_by("fit")
+
+
+def test_null_controllers_are_the_default_list(tmp_path: Path) -> None:
+    # found by the fuzz test: `--set controllers=` used to reach the non-empty check with None
+    assert _load(tmp_path, "", ("controllers=",)).controllers == cfg.default_controllers(0)
+    assert "controllers: must be a non-empty list" in _error(tmp_path, "controllers: []")

@@ -51,8 +51,7 @@ STATE_FEEDBACK = ("ekf", "true")
 Bounds = tuple[float | None, float | None]  # (u_min, u_max); None: no bound on that side
 Scenario = tuple[float, float]  # (amplitude, omega) of the reference
 
-_RATE = check("in [0, 1]", lambda value: value is None or 0.0 <= value <= 1.0)
-_OPTIONAL_NON_NEGATIVE = check(">= 0", lambda value: value is None or value >= 0)
+_RATE = check("in [0, 1]", lambda value: 0.0 <= value <= 1.0)
 
 
 def check_bounds(where: str, constrained: bool, u_min: float | None, u_max: float | None) -> None:
@@ -109,11 +108,11 @@ class ResultRow:
     fallbacks: int = field(metadata=NON_NEGATIVE)
     clf_condition_rate: float = field(metadata=_RATE)
     saturation_rate: float = field(metadata=_RATE)
-    training_seed: int | None = field(default=None, metadata=_OPTIONAL_NON_NEGATIVE)
+    training_seed: int | None = field(default=None, metadata=NON_NEGATIVE)
     sweep: Mapping[str, Any] | None = None
     slack_active_rate: float | None = field(default=None, metadata=_RATE)
-    total_variation_u: float | None = field(default=None, metadata=_OPTIONAL_NON_NEGATIVE)
-    rms_delta_u: float | None = field(default=None, metadata=_OPTIONAL_NON_NEGATIVE)
+    total_variation_u: float | None = field(default=None, metadata=NON_NEGATIVE)
+    rms_delta_u: float | None = field(default=None, metadata=NON_NEGATIVE)
 
     def __post_init__(self) -> None:
         check_bounds("", self.constrained, self.u_min, self.u_max)
