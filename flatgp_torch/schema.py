@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import numbers
 import types
 import typing
@@ -98,6 +99,16 @@ def _is_real(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not _is_bool(value)
 
 
+def _is_finite_real(value: Any) -> bool:
+    """A real number that is a finite float (an integer too large for a float is not)."""
+    if not _is_real(value):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
 def _convert_scalar(annotation: Any, value: Any, path: str) -> Any:
     if annotation is bool:
         if not _is_bool(value):
@@ -108,7 +119,7 @@ def _convert_scalar(annotation: Any, value: Any, path: str) -> Any:
             raise SchemaError(path, f"expected an integer, got {describe(value)}")
         return int(value)
     if annotation is float:
-        if not _is_real(value) or not np.isfinite(float(value)):
+        if not _is_finite_real(value):
             raise SchemaError(path, f"expected a finite number, got {describe(value)}")
         return float(value)
     if annotation is str:
@@ -129,7 +140,7 @@ def _convert(annotation: Any, value: Any, path: str) -> Any:
     if annotation == (float | str | bool):
         if not (isinstance(value, str) or _is_bool(value) or _is_real(value)):
             raise SchemaError(path, f"expected a number, string or boolean, got {describe(value)}")
-        if _is_real(value) and not np.isfinite(float(value)):
+        if _is_real(value) and not _is_finite_real(value):
             raise SchemaError(path, f"expected a finite number, got {describe(value)}")
         return value.item() if isinstance(value, np.generic) else value
     if origin in (typing.Union, types.UnionType):
