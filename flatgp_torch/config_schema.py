@@ -299,6 +299,10 @@ class ScenarioConfig:
     amplitude: float = 0.2
     omegas: tuple[float, ...] = field(default=(0.3, 0.5, 0.7, 0.9), metadata=ALL_POSITIVE)
 
+    def references(self) -> tuple[ReferenceConfig, ...]:
+        """One reference per ``omegas`` entry, in order."""
+        return tuple(ReferenceConfig(self.kind, self.amplitude, omega) for omega in self.omegas)
+
 
 @dataclass(frozen=True)
 class EvaluationConfig:

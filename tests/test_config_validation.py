@@ -12,6 +12,7 @@ import torch
 from flatgp_torch import config as cfg
 from flatgp_torch.control.settings import FilterSettings
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
+from flatgp_torch.pipelines.components import build_components
 
 
 def _load(tmp_path: Path, text: str, overrides: tuple[str, ...] = ()) -> cfg.ExperimentConfig:
@@ -159,3 +160,26 @@ def test_null_controllers_are_the_default_list(tmp_path: Path) -> None:
     # found by the fuzz test: `--set controllers=` used to reach the non-empty check with None
     assert _load(tmp_path, "", ("controllers=",)).controllers == cfg.default_controllers(0)
     assert "controllers: must be a non-empty list" in _error(tmp_path, "controllers: []")
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ("{rh: 1.0}", "controllers.0.params.rh: unknown parameter 'rh' (did you mean 'rho'?)"),
+        ("{rho: -1}", "controllers.0.params: rho must be finite and > 0, got -1"),
+        ("{method: cvx}", "controllers.0.params: method must be one of ('exact', 'clarabel')"),
+        ("{beta_half: x}", "controllers.0.params"),
+    ],
+)
+def test_socp_parameters_are_filter_settings_checked_before_a_run(
+    tmp_path: Path, params: str, message: str
+) -> None:
+    config = _load(tmp_path, f"controllers: [{{name: socp, params: {params}}}]")
+    with pytest.raises(cfg.ConfigError) as caught:
+        build_components(config)
+    assert str(caught.value).startswith(message)
+
+
+def test_the_default_flat_state_sensor_measures_the_whole_flat_state() -> None:
+    components = build_components(cfg.ExperimentConfig())
+    assert components.sensor().indices == tuple(range(components.flat_order))

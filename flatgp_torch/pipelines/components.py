@@ -4,20 +4,30 @@ Shared by the train and evaluate pipelines, numpy only. Every builder turns the 
 ``ValueError``/``TypeError`` about a bad value into a :class:`~flatgp_torch.config.ConfigError`
 naming the config key it came from, so the CLIs report e.g.
 ``system.true_params: unknown parameter 'mass' for system 'quadrotor_1d'; valid: tau, ...``.
+
+One route from config to components: each typed section is handed to its library builder in
+one place (:func:`reference_from_config`, :meth:`Components.sensor`, :meth:`Components.ekf`,
+:meth:`Components.controller`), and the one CLF of the experiment, :attr:`Components.clf`
+(from ``lqr.Q`` and ``lqr.R``), is what every controller receives. The SOCP entries' filter
+parameters are checked against :class:`~flatgp_torch.control.settings.FilterSettings` by
+:func:`build_components`, before any run starts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from flatgp_torch.config import ConfigError, ExperimentConfig, ReferenceConfig
+from flatgp_torch.config import ConfigError, ControllerConfig, ExperimentConfig, ReferenceConfig
 from flatgp_torch.control.clf import ClfDesign, lqr_clf
 from flatgp_torch.control.controllers import CONTROLLERS, Controller, Posterior, make_controller
+from flatgp_torch.control.settings import FilterSettings
 from flatgp_torch.estimation import FlatStateEKF
 from flatgp_torch.references import Reference, make_reference
+from flatgp_torch.schema import to_data, unknown_message
 from flatgp_torch.sensors import Sensor, make_sensor
 from flatgp_torch.systems import SYSTEMS, FlatSystem, make_system
 
@@ -36,11 +46,27 @@ def _keyed(key: str, build: Callable[[], T]) -> T:
         raise ConfigError(key, str(error).splitlines()[0]) from None
 
 
-def reference_from_config(spec: ReferenceConfig | dict[str, Any], key: str) -> Reference:
-    """``references.make_reference`` of a reference section (or spec dict) found at ``key``."""
-    if isinstance(spec, ReferenceConfig):
-        spec = {"kind": spec.kind, "amplitude": spec.amplitude, "omega": spec.omega}
-    return _keyed(key, lambda: make_reference(spec))
+def reference_from_config(spec: ReferenceConfig | Mapping[str, Any], key: str) -> Reference:
+    """``references.make_reference`` of a reference section (or spec mapping) found at ``key``."""
+    data = to_data(spec)
+    return _keyed(key, lambda: make_reference(data))
+
+
+#: The SOCP parameters that are filter settings (the input bounds come from the evaluation).
+_FILTER_PARAMETERS = tuple(
+    f.name for f in dataclasses.fields(FilterSettings) if f.name != "input_bounds"
+)
+
+
+def _check_filter_parameters(index: int, entry: ControllerConfig) -> None:
+    """An ``socp`` entry's ``params`` must be valid :class:`FilterSettings` fields."""
+    key = f"controllers.{index}.params"
+    for name in entry.params:
+        if name not in _FILTER_PARAMETERS:
+            raise ConfigError(
+                f"{key}.{name}", unknown_message(name, _FILTER_PARAMETERS, "parameter")
+            )
+    _keyed(key, lambda: FilterSettings(**entry.params))
 
 
 @dataclass(frozen=True)
@@ -138,11 +164,12 @@ def build_components(config: ExperimentConfig) -> Components:
             raise ConfigError(
                 f"controllers.{index}.name", f"unknown controller {entry.name!r} ({hint})"
             )
+        if entry.name == "socp":
+            _check_filter_parameters(index, entry)
     components = Components(config=config, plant=plant, nominal=nominal, clf=clf)
     components.ekf(config.training.control_dt)  # validates the sensor and EKF sections
     reference_from_config(config.training.reference, "training.reference")
     for index, scenario in enumerate(config.evaluation.scenarios):
-        for omega in scenario.omegas:
-            spec = {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": omega}
-            reference_from_config(spec, f"evaluation.scenarios.{index}")
+        for reference in scenario.references():
+            reference_from_config(reference, f"evaluation.scenarios.{index}")
     return components
