@@ -188,7 +188,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = load_strict(value_text) if value_text.strip() else None
     except yaml.YAMLError as error:
         problem = _yaml_problem(error, "invalid YAML")
-        raise ConfigError(".".join(keys), f"--set value {value_text!r}{problem}") from None
+        shown = value_text if len(value_text) <= 60 else value_text[:57] + "..."
+        raise ConfigError(".".join(keys), f"--set value {shown!r}{problem}") from None
     return keys, value
 
 

@@ -88,7 +88,11 @@ def unknown_message(key: str, valid: Iterable[str], what: str = "key") -> str:
 
 def describe(value: Any) -> str:
     """``repr`` and type name of a value, for error messages."""
-    return f"{value!r} ({type(value).__name__})"
+    try:
+        text = repr(value)
+    except ValueError:  # an int beyond Python's int-string conversion limit
+        text = f"<{value.bit_length()}-bit integer>"
+    return f"{text} ({type(value).__name__})"
 
 
 def _is_bool(value: Any) -> bool:

@@ -7,7 +7,8 @@ silently keeps the last of two equal keys. :func:`load_strict` differs in exactl
 * an unquoted date or timestamp stays a string;
 * a YAML 1.2 float such as ``1e-3`` is a float;
 * ``!!set``, ``!!binary``, ``!!omap``, ``!!pairs`` and ``!!timestamp`` are refused;
-* a key given twice in one mapping is refused.
+* a key given twice in one mapping is refused;
+* an integer beyond Python's int-string conversion limit is refused (not a ``ValueError``).
 
 Every refusal is a :class:`yaml.YAMLError` with the line and column of the offending node, so
 the caller reports it like any other YAML error.
@@ -56,6 +57,14 @@ class _StrictLoader(yaml.SafeLoader):
                 seen.add(key)
         return super().construct_mapping(node, deep=deep)
 
+    def construct_yaml_int(self, node: yaml.ScalarNode) -> int:
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError as error:  # beyond Python's int-string conversion limit
+            raise yaml.constructor.ConstructorError(
+                None, None, f"integer out of range ({str(error).split(':')[0]})", node.start_mark
+            ) from None
+
 
 def _refuse(loader: _StrictLoader, node: yaml.Node) -> None:
     raise yaml.constructor.ConstructorError(
@@ -71,6 +80,7 @@ _StrictLoader.yaml_implicit_resolvers = {
     for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
 }
 _StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float", _YAML12_FLOAT, list("-+.0123456789"))
+_StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_yaml_int)
 for _tag in _REFUSED_TAGS:
     _StrictLoader.add_constructor(f"tag:yaml.org,2002:{_tag}", _refuse)
 

@@ -54,6 +54,7 @@ SCALARS = [
     ".nan",
     "9223372036854775808",
     "1" + "0" * 400,  # an integer no float can hold
+    "1" + "0" * 5000,  # beyond Python's int-string conversion limit
     "18446744073709551616",
     "1_000",
     "0x1f",

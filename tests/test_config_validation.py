@@ -183,3 +183,10 @@ def test_socp_parameters_are_filter_settings_checked_before_a_run(
 def test_the_default_flat_state_sensor_measures_the_whole_flat_state() -> None:
     components = build_components(cfg.ExperimentConfig())
     assert components.sensor().indices == tuple(range(components.flat_order))
+
+
+def test_an_integer_beyond_the_conversion_limit_is_a_config_error(tmp_path: Path) -> None:
+    huge = "1" + "0" * 5000
+    assert "integer out of range" in _error(tmp_path, f"gp: {{lr: {huge}}}")
+    message = _error(tmp_path, "", (f"gp.lr={huge}",))
+    assert message.startswith("gp.lr: --set value '1000") and len(message) < 200

@@ -52,6 +52,11 @@ class Outer:
         ({"name": "x", "inner": {"rate": True}}, "inner.rate: expected a finite number"),
         ({"name": "x", "inner": {"rate": 10**400}}, "inner.rate: expected a finite number"),
         ({"name": "x", "table": {"k": -(10**400)}}, "table.k: expected a finite number"),
+        ({"name": "x", "inner": {"count": 2.0**0.5}}, "inner.count: expected an integer"),
+        (
+            {"name": "x", "inner": {"rate": 10**5000}},
+            f"inner.rate: expected a finite number, got <{(10**5000).bit_length()}-bit integer>",
+        ),
         ({"name": "x", "inner": {"count": 1.0}}, "inner.count: expected an integer"),
         ({"name": "x", "inner": {"count": 1}}, "inner.count: must be >= 2, got 1"),
         ({"name": "x", "items": [{}, {"count": 3}]}, "items.1.count: three is refused"),

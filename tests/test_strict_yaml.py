@@ -48,6 +48,7 @@ def test_dates_stay_strings_and_yaml12_exponents_are_floats(text: str, value: ob
         "v: !!timestamp 2021-12-15",
         "a: 1\na: 2",
         "{a: 1, b: {c: 1, c: 2}}",
+        "v: 1" + "0" * 5000,
     ],
 )
 def test_non_json_tags_and_duplicate_keys_are_yaml_errors(text: str) -> None:
