@@ -74,8 +74,12 @@ NON_EMPTY = check("a non-empty list", lambda value: len(value) > 0)
 
 
 def join(path: str, key: str | int) -> str:
-    """``path.key`` (just ``key`` at the root)."""
-    return f"{path}.{key}" if path else str(key)
+    """``path.key`` (just ``key`` at the root); a key that is empty or not printable (e.g. holds
+    a newline) is written as its ``repr``, so that the path stays one line."""
+    text = str(key)
+    if not text or not text.isprintable():
+        text = repr(text)
+    return f"{path}.{text}" if path else text
 
 
 def unknown_message(key: str, valid: Iterable[str], what: str = "key") -> str:

@@ -46,6 +46,8 @@ class Outer:
         ({"name": ""}, "name: expected a non-empty string, got '' (str)"),
         ({"name": "x", "nmae": 1}, "nmae: unknown key 'nmae' (did you mean 'name'?)"),
         ({"name": "x", "zzz": 1}, "zzz: unknown key 'zzz' (valid: anything, inner, items,"),
+        ({"name": "x", "a\nb": 1}, "'a\\nb': unknown key 'a\\nb' (valid:"),
+        ({"name": "x", "inner": {"": 1}}, "inner.'': unknown key ''"),
         ({"name": "x", "kind": True}, "kind: expected one of ['a', 'b', 0.5], got True"),
         ({"name": "x", "inner": {"rate": 0}}, "inner.rate: must be > 0, got 0"),
         ({"name": "x", "inner": {"rate": math.inf}}, "inner.rate: expected a finite number"),
