@@ -29,7 +29,7 @@ from scipy.linalg import solve_triangular
 from threadpoolctl import threadpool_limits
 
 from flatgp_torch.gp.export import export_posterior
-from flatgp_torch.gp.models import ControlAffineGP
+from flatgp_torch.gp.model import ControlAffineGP
 from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 
 STATE_DIM = 3

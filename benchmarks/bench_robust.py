@@ -70,7 +70,7 @@ def make_forward_posterior(num_train: int, rng: np.random.Generator, directory: 
     import torch
 
     from flatgp_torch.gp.export import export_posterior
-    from flatgp_torch.gp.models import ControlAffineGP
+    from flatgp_torch.gp.model import ControlAffineGP
     from flatgp_torch.gp.posterior import load_posterior
 
     x = rng.uniform(-2.0, 2.0, (num_train, STATE_DIM + 1))
@@ -96,8 +96,8 @@ def fitted_inverse_posterior(config, z: np.ndarray, u: np.ndarray, v: np.ndarray
     """An :class:`InverseGP` on ``(z, u, v)`` fitted with the config's ``gp`` optimiser settings."""
     import torch
 
+    from flatgp_torch.gp.fit import fit_gp
     from flatgp_torch.gp.inverse_model import InverseGP, inverse_posterior, inverse_training_set
-    from flatgp_torch.gp.models import fit_gp
 
     inputs, targets = inverse_training_set(z, u, v, nominal)
     model = InverseGP(torch.from_numpy(inputs), torch.from_numpy(targets)).double()

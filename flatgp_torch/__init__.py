@@ -34,19 +34,22 @@ if TYPE_CHECKING:
     )
     from flatgp_torch.estimation import FlatStateEKF
     from flatgp_torch.gp.export import export_posterior
+    from flatgp_torch.gp.fit import FitRecord, fit_gp
     from flatgp_torch.gp.kernels import ControlAffineKernel
     from flatgp_torch.gp.means import AffineMean
-    from flatgp_torch.gp.models import ControlAffineGP, FitRecord, fit_gp
+    from flatgp_torch.gp.model import ControlAffineGP
     from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+    from flatgp_torch.gp.sparse_model import SparseControlAffineGP
     from flatgp_torch.simulation import Rollout, simulate, simulate_batch
 
 
 _EXPORTS: dict[str, str] = {
     "ControlAffineKernel": "flatgp_torch.gp.kernels",
     "AffineMean": "flatgp_torch.gp.means",
-    "ControlAffineGP": "flatgp_torch.gp.models",
-    "fit_gp": "flatgp_torch.gp.models",
-    "FitRecord": "flatgp_torch.gp.models",
+    "ControlAffineGP": "flatgp_torch.gp.model",
+    "SparseControlAffineGP": "flatgp_torch.gp.sparse_model",
+    "fit_gp": "flatgp_torch.gp.fit",
+    "FitRecord": "flatgp_torch.gp.fit",
     "export_posterior": "flatgp_torch.gp.export",
     "load_posterior": "flatgp_torch.gp.posterior",
     "AffinePosterior": "flatgp_torch.gp.posterior",
@@ -78,6 +81,7 @@ __all__ = [
     "FitRecord",
     "FlatStateEKF",
     "Rollout",
+    "SparseControlAffineGP",
     "__version__",
     "config",
     "control",

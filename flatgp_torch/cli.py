@@ -239,6 +239,12 @@ def _prepare_then_execute_handled(
     return _execute(prog, run, body, debug)
 
 
+def _warn_ignored_overrides(prog: str, stage: str, overrides: Sequence[str]) -> None:
+    """One warning line per ``--set`` override whose section ``stage`` never reads."""
+    for text in config_module.ignored_overrides(stage, overrides):
+        print(f"{prog}: warning: --set {text}: not read by {stage}", file=sys.stderr)
+
+
 def _invocation(argv: Sequence[str] | None, script: str) -> tuple[str, list[str]]:
     """Program name and arguments: from ``sys.argv`` when ``argv`` is ``None``."""
     if argv is None:
@@ -257,7 +263,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         from flatgp_torch.pipelines import train as train_pipeline
 
         setup = train_pipeline.prepare_training(config)
-        # Call site for the ignored --set keys check (config engineer's function, not merged yet).
+        _warn_ignored_overrides(prog, "train", args.overrides)
         run = _run_directory(args, config, "train", [prog, *argv], {}, [args.config])
         return run, lambda: train_pipeline.run_training(setup, run)
 
@@ -283,7 +289,7 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         setup = evaluate_pipeline.prepare_evaluation(config, args.posterior)
         for note in setup.notes:
             print(f"{prog}: {note}", file=sys.stderr)
-        # Call site for the ignored --set keys check (config engineer's function, not merged yet).
+        _warn_ignored_overrides(prog, "evaluate", args.overrides)
         run = _run_directory(
             args,
             config,

@@ -210,7 +210,7 @@ class KernelConfig:
 
     ``ard`` gives one lengthscale per flat-state coordinate. ``min_lengthscale`` bounds every
     lengthscale of the block below, :math:`\ell_d \ge \ell_{\min}` (``null``: the library's
-    bound, ``models.LENGTHSCALE_LOWER_BOUND`` = 1e-4, which also applies to smaller values), e.g.
+    bound, ``gp.defaults.LENGTHSCALE_LOWER_BOUND`` = 1e-4, which also applies to smaller values), e.g.
     to keep the :math:`\beta` block from fitting the estimation noise of the targets.
     """
 

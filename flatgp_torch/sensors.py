@@ -166,8 +166,8 @@ def make_sensor(spec: Mapping[str, Any], system: FlatSystem) -> Sensor:
     """Build a sensor for ``system`` from ``{"kind": ..., "noise_std": ..., ...}``.
 
     Kinds:
-        ``"flat_state"``: :class:`FlatStateSensor` with ``indices`` (default ``[0]``, the
-        flat output) on ``n = system.flat_order``.
+        ``"flat_state"``: :class:`FlatStateSensor` with ``indices`` (default: the whole flat
+        state, entries ``0 .. n-1``) on ``n = system.flat_order``.
         ``"pendulum_tip"``: :class:`PendulumTipSensor`; only for the ``pendulum`` system,
         ``length`` defaults to the system's rod length.
 
@@ -190,7 +190,7 @@ def make_sensor(spec: Mapping[str, Any], system: FlatSystem) -> Sensor:
         raise ValueError(f"sensor {kind!r} needs parameter 'noise_std'")
     dropout = arguments.get("dropout", 0.0)
     if kind == "flat_state":
-        indices = arguments.get("indices", [0])
+        indices = arguments.get("indices", range(system.flat_order))
         return FlatStateSensor(indices, arguments["noise_std"], system.flat_order, dropout)
     if system.name != "pendulum":
         raise ValueError(f"sensor 'pendulum_tip' needs the pendulum system, got {system.name!r}")

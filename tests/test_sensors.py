@@ -70,8 +70,9 @@ def test_dropout_drops_whole_samples_at_the_given_rate() -> None:
 
 def test_make_sensor() -> None:
     quadrotor, pendulum = make_system("quadrotor_1d"), make_system("pendulum")
-    sensor = make_sensor({"kind": "flat_state", "noise_std": [0.01]}, quadrotor)
-    assert isinstance(sensor, FlatStateSensor) and sensor.indices == (0,) and sensor.n == 3
+    sensor = make_sensor({"kind": "flat_state", "noise_std": [0.01, 0.02, 0.05]}, quadrotor)
+    # default: the whole flat state z = [y, y', y''], as the config reference documents
+    assert isinstance(sensor, FlatStateSensor) and sensor.indices == (0, 1, 2) and sensor.n == 3
     sensor = make_sensor(
         {"kind": "flat_state", "indices": [0, 2], "noise_std": 0.1, "dropout": 0.2}, quadrotor
     )

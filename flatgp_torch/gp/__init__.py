@@ -10,8 +10,7 @@ Training (imports torch and gpytorch), one concept per module:
   :mod:`~flatgp_torch.gp.initialisation` (data-driven hyperparameters);
 * :mod:`~flatgp_torch.gp.fit` (:func:`fit_gp`, :class:`FitRecord`) with its losses
   (:mod:`~flatgp_torch.gp.objectives`), restarts (:mod:`~flatgp_torch.gp.restarts`) and jitter
-  escalation (:mod:`~flatgp_torch.gp.jitter`); :mod:`~flatgp_torch.gp.models` re-exports the
-  model and fit names in one import;
+  escalation (:mod:`~flatgp_torch.gp.jitter`);
 * :mod:`~flatgp_torch.gp.conversion` (gpytorch modules to numpy kernels),
   :mod:`~flatgp_torch.gp.export` (:func:`export_posterior`) and
   :mod:`~flatgp_torch.gp.sparse_arrays` (the arrays of a sparse posterior).

@@ -96,8 +96,6 @@ class Components:
         }
         if section.indices is not None:
             spec["indices"] = list(section.indices)
-        elif section.kind == "flat_state":
-            spec["indices"] = list(range(self.flat_order))
         return _keyed("sensor", lambda: make_sensor(spec, self.plant))
 
     def controller(

@@ -194,8 +194,9 @@ def _beta_half(config: ExperimentConfig) -> float:
 def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
     import torch
 
+    from flatgp_torch.gp.fit import fit_gp
     from flatgp_torch.gp.means import AffineMean
-    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.model import ControlAffineGP
 
     config = components.config.gp
     dtype = getattr(torch, config.dtype)
@@ -260,6 +261,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         posterior_path = export_posterior(
             model,
             run.file(POSTERIOR_FILE),
+            max_cholesky_size=config.gp.max_cholesky_size,
             metadata=experiment_block(
                 config.system.name,
                 components.plant,

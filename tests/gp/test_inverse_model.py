@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from flatgp_torch.gp.fit import fit_gp
 from flatgp_torch.gp.inverse_model import (
     InverseGP,
     inverse_posterior,
     inverse_posterior_arrays,
     inverse_training_set,
 )
-from flatgp_torch.gp.models import fit_gp
 from flatgp_torch.systems import make_system
 from tests.helpers.gp_models import BIG
 

@@ -115,7 +115,7 @@ def test_results_are_complete_and_socp_beats_nominal_lqr(quick_runs: tuple[Path,
     _, evaluate = quick_runs
     config = load_config(QUICK)
     document = json.loads((evaluate / "results.json").read_text())
-    assert document["schema"] == 1
+    assert document["schema"] == 2
     rows = document["rows"]
     assert all(set(row) == set(report.ROW_KEYS) for row in rows)
     cells = {
@@ -374,8 +374,9 @@ def test_a_non_finite_line_search_on_real_data_no_longer_kills_the_fit(
     import torch
 
     from flatgp_torch.data import TrainingData
+    from flatgp_torch.gp.fit import fit_gp
     from flatgp_torch.gp.means import AffineMean
-    from flatgp_torch.gp.models import ControlAffineGP, fit_gp
+    from flatgp_torch.gp.model import ControlAffineGP
 
     train, _ = quick_runs
     data = TrainingData.load(train / "dataset.npz")
