@@ -83,8 +83,9 @@ CODE_NOT_CONVERGED = 2
 
 _REL_SLOPE_TOL = 1e-14
 _COLLAPSE_TOL = 4.0 * float(np.finfo(np.float64).eps)
-_SINGULAR_TOL = 4.0 * float(np.finfo(np.float64).eps)
+_SINGULAR_TOL = 16.0 * float(np.finfo(np.float64).eps)
 _ABSOLUTE_COLLAPSE = 1e-3 * float(np.finfo(np.float64).eps)
+_SUBNORMAL_SPACING = 4.0 * math.ulp(0.0)
 _MAX_ITER = 200
 
 
@@ -149,8 +150,10 @@ def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, ops: _Ops) -> tuple[Any, Any, 
 
     A Cholesky factor pivoted on the larger diagonal entry, so that it exists for every PSD
     :math:`\Sigma` (singular, :math:`\Sigma_{11} \to 0` or :math:`\Sigma_{00} \to 0`) without
-    dividing by a small pivot. With :math:`\delta = \det\Sigma` (set to 0 below
-    :math:`4\epsilon\, \Sigma_{00}\Sigma_{11}`, so that a rank-one :math:`\Sigma` has an exact kink):
+    dividing by a small pivot. With :math:`\delta = \det\Sigma = \lambda_{min}\lambda_{max}`, set to
+    0 when :math:`\lambda_{min} \le 16 \epsilon\, \lambda_{max}` (:math:`\delta \le 16 \epsilon\,
+    \lambda_{max}^2`): an eigenvalue below the rounding level of :math:`\Sigma`'s entries is the
+    rounding of a zero, so that a numerically rank-one :math:`\Sigma` has an exact kink:
 
     .. math::
 
@@ -169,8 +172,9 @@ def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, ops: _Ops) -> tuple[Any, Any, 
     safe_pivot = ops.where(nonzero, pivot, 1.0)
     root = ops.sqrt(ops.maximum(pivot, 0.0))
     off_diagonal = ops.where(nonzero, s01 / ops.sqrt(safe_pivot), 0.0)
+    lam_max = 0.5 * (s00 + s11) + ops.sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
     det = s00 * s11 - s01 * s01
-    det = ops.where(det <= _SINGULAR_TOL * s00 * s11, 0.0, det)
+    det = ops.where(det <= _SINGULAR_TOL * lam_max * lam_max, 0.0, det)
     rest = ops.sqrt(det / safe_pivot)
     return (
         ops.where(pivot_on_u, off_diagonal, root),
@@ -294,7 +298,9 @@ def minimise(coef: FilterCoefficients, u_min: Any, u_max: Any, ops: _Ops) -> tup
     qa = coef.qa
     u_clip = ops.minimum(ops.maximum(u_free, u_min), u_max)
     excess = clf_excess(coef, u_clip, ops)
-    done = degenerate | (excess <= 0.0)
+    # J >= q with equality at u_clip when g(u_clip) <= 0; with w = 0 (k = s = 0) the penalty
+    # rho max(g0, 0)^2 does not depend on u, so u_clip minimises J too.
+    done = degenerate | (excess <= 0.0) | ((coef.k == 0.0) & (coef.s == 0.0))
     u = u_clip
     if not ops.all(done):
         q_min = coef.qc - 0.25 * coef.qb * coef.qb / qa
@@ -315,7 +321,8 @@ def minimise(coef: FilterCoefficients, u_min: Any, u_max: Any, ops: _Ops) -> tup
         u = ops.where(at_low, low, ops.where(at_high, high, u_clip))
         done = done | at_low | at_high
         step_before_last = step = high - low
-        floor = _ABSOLUTE_COLLAPSE * step  # for an optimum at u = 0 (a kink of sigma there)
+        # for an optimum at u = 0 (a kink of sigma there), and never below the subnormal spacing
+        floor = ops.maximum(_ABSOLUTE_COLLAPSE * step, _SUBNORMAL_SPACING)
         for _ in range(_MAX_ITER):
             if ops.all(done):
                 break

@@ -634,3 +634,58 @@ def test_exact_is_not_stalled_by_a_near_kink_of_sigma():
     )
     assert solution.status == "optimal"
     assert solution.u == pytest.approx(-2000.0 / 3202.02, rel=1e-12)
+
+
+# --------------------------------------------------------------------------- degenerate instances
+def test_exact_solves_w_zero_with_subnormal_sigma_like_clarabel():
+    """Issue 11: w = 0, a subnormal off-diagonal, u_max = 0 (was fallback:no_convergence)."""
+    p = {
+        "c": np.array([0.0, 1.2445992]),
+        "Sigma": np.array([[0.0, 8.9e-313], [8.9e-313, 17.0]]),
+        "v_des": 0.0, "v_nom": 0.0, "w": 0.0, "h": -1.0, "u_min": -math.inf, "u_max": 0.0,
+    }  # fmt: skip
+    exact = solve_filter(**p, method="exact")
+    clarabel = solve_filter(**p, method="clarabel")
+    assert exact.status == clarabel.status == "optimal"
+    assert abs(exact.u - clarabel.u) <= 1e-12
+    assert exact.d == clarabel.d == 1.0  # the slack max(-h, 0) that w = 0 needs
+    assert kkt_residual_to_rounding(p, exact.u) < 1e-8
+
+
+@pytest.mark.parametrize("w", [1e-300, 1e-160, 1.0])
+def test_exact_converges_on_subnormal_sigma_with_active_constraint(w):
+    p = {
+        "c": np.array([0.0, 1.5]),
+        "Sigma": np.array([[0.0, 8.9e-313], [8.9e-313, 17.0]]),
+        "v_des": 0.0, "v_nom": 0.0, "w": w, "h": -1.0, "u_min": -math.inf, "u_max": 0.0,
+    }  # fmt: skip
+    solution = solve_filter(**p, method="exact")
+    assert solution.status == "optimal"
+    assert kkt_residual_to_rounding(p, solution.u) < 1e-8
+
+
+def test_exact_kkt_regression_eigenvalue_at_rounding_level():
+    """Issue 11: the randomised KKT property failed on Sigma = diag(1.42e-14, 9) (at u = -1.86e-7).
+
+    Its small eigenvalue lies below 16 eps lambda_max, the rounding level of Sigma's entries:
+    the filter's factor treats it as zero, as the independent truth here does.
+    """
+    test_exact_kkt_property.hypothesis.inner_test(
+        data=[0.0, 6.0, 1.192092896e-07, 0.0, 3.0, 0.0, 0.0, 1.0, 0.0],
+        log_scale=0.0,
+        bounds=(0.0, 0.0, False, False),
+    )
+
+
+@pytest.mark.parametrize("bound", [-2.0, 0.0, 3.5])
+@pytest.mark.parametrize("w", [0.0, 0.7])
+def test_exact_zero_width_bounds(bound, w):
+    p = {
+        "c": np.array([0.3, 2.0]), "Sigma": np.array([[0.5, 0.1], [0.1, 0.2]]),
+        "v_des": 1.0, "v_nom": 0.0, "w": w, "h": -0.5, "u_min": bound, "u_max": bound,
+    }  # fmt: skip
+    exact = solve_filter(**p, method="exact")
+    clarabel = solve_filter(**p, method="clarabel")
+    assert exact.status == "optimal" and exact.u == bound
+    assert clarabel.status.startswith("optimal") and clarabel.u == bound
+    assert abs(exact.d - max(float(clf_excess(p, bound)), 0.0)) <= 1e-12
