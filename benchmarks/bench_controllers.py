@@ -14,7 +14,7 @@ Measured, with BLAS pinned to one thread (threadpoolctl), on flat states around 
   ``affine_form``, solve) with the nominal-mean posterior;
 * the posterior query alone, with the nominal and with the zero prior mean (their difference
   is the cost of the nominal model's flat maps per query), and the filter solve alone (the pre-validated
-  :class:`~flatgp_torch.control.socp.ExactFilter` vs. the persistent cvxpy/Clarabel
+  :class:`~flatgp_torch.control.exact_filter.ExactFilter` vs. the persistent cvxpy/Clarabel
   :class:`~flatgp_torch.control.SocpFilter`) on the same problems: the closed-loop problems
   (``v_des = v_nom``: the CLF constraint is rarely active) and the same problems with ``v_des``
   pushed by 3 along ``sign(w)``, so that the closed form violates the CLF condition and the
@@ -52,7 +52,7 @@ from threadpoolctl import threadpool_limits
 
 from flatgp_torch import AffinePosterior, load_posterior
 from flatgp_torch.control import Controller, SocpFilter, lqr_clf, make_controller
-from flatgp_torch.control.socp import ExactFilter
+from flatgp_torch.control.exact_filter import ExactFilter
 from flatgp_torch.references import Sinusoid
 from flatgp_torch.systems import make_system
 

@@ -16,6 +16,8 @@ GP prior mean do at every step -- there numpy's per-call overhead on 0-d or 1-el
 
 from __future__ import annotations
 
+import math
+import operator
 import sys
 from collections.abc import Callable
 from types import ModuleType, SimpleNamespace
@@ -43,10 +45,33 @@ def _clip_float(value: float, lower: float, upper: float) -> float:
     return min(max(value, lower), upper)
 
 
+_EXACT = {"sqrt": math.sqrt, "abs": abs}
+"""Correctly rounded operations: Python's are bit-identical to numpy's, and faster on a float."""
+
+
+def _where_float(condition: bool, if_true: Any, if_false: Any) -> Any:
+    return if_true if condition else if_false
+
+
 SCALAR_MATH = SimpleNamespace(
-    **{name: _on_floats(getattr(np, name)) for name in SHARED_FUNCTIONS}, clip=_clip_float
+    **{name: _on_floats(getattr(np, name)) for name in SHARED_FUNCTIONS if name not in _EXACT},
+    **_EXACT,
+    clip=_clip_float,
+    where=_where_float,
+    maximum=max,
+    minimum=min,
+    isfinite=math.isfinite,
+    logical_not=operator.not_,
+    all=bool,
+    any=bool,
 )
-"""The array-module stand-in for Python floats: the :data:`SHARED_FUNCTIONS` and ``clip``.
+"""The array-module stand-in for Python floats, the one scalar/array namespace of the package.
+
+Formulas written against ``xp`` run on numpy arrays with ``xp = numpy`` and on Python floats
+with ``xp = SCALAR_MATH``: the :data:`SHARED_FUNCTIONS`, ``clip`` and the numpy names
+``where``, ``maximum``, ``minimum``, ``isfinite``, ``logical_not``, ``all``, ``any`` (on a
+``bool`` condition). ``sqrt`` and ``abs`` are Python's (correctly rounded, hence bit-identical
+to numpy's); ``maximum``/``minimum`` are ``max``/``min``.
 
 Each function is numpy's own ufunc converted back to ``float``, not :mod:`math`'s: numpy's
 SIMD transcendental functions can differ from the C library's by an ulp (``arcsin`` does on

@@ -9,23 +9,15 @@ control step, where numpy's per-call overhead would dominate) and numpy arrays (
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["project_psd", "project_psd_2x2", "project_psd_2x2_floats"]
+__all__ = ["project_psd", "project_psd_2x2"]
 
 
-def project_psd_2x2(
-    s00: Any,
-    s01: Any,
-    s11: Any,
-    sqrt: Callable[[Any], Any],
-    where: Callable[[Any, Any, Any], Any],
-) -> tuple[Any, Any, Any]:
+def project_psd_2x2(s00: Any, s01: Any, s11: Any, xp: Any = np) -> tuple[Any, Any, Any]:
     r"""Projection of :math:`\Sigma = [[s_{00}, s_{01}], [s_{01}, s_{11}]]` onto the PSD cone.
 
     With the eigenvalues :math:`\lambda_\pm = \tfrac12 (s_{00} + s_{11}) \pm r`,
@@ -36,29 +28,21 @@ def project_psd_2x2(
 
         \lambda_+ v_+ v_+^\top = \frac{\lambda_+}{\lambda_+ - \lambda_-}\,(\Sigma - \lambda_- I),
 
-    since :math:`\Sigma - \lambda_- I = (\lambda_+ - \lambda_-) v_+ v_+^\top`. ``sqrt`` and
-    ``where(condition, a, b)`` are ``math.sqrt`` and a conditional expression for Python floats,
-    ``np.sqrt`` and ``np.where`` for arrays. Returns ``(p00, p01, p11)``.
+    since :math:`\Sigma - \lambda_- I = (\lambda_+ - \lambda_-) v_+ v_+^\top`. ``xp`` is numpy for
+    arrays or :data:`~flatgp_torch._array.SCALAR_MATH` for Python floats. Returns ``(p00, p01, p11)``.
     """
     centre = 0.5 * (s00 + s11)
-    radius = sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
+    radius = xp.sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
     lam_plus = centre + radius
     lam_minus = centre - radius
     keep = lam_minus >= 0.0
     unchanged_or_zero = keep | (lam_plus <= 0.0)  # otherwise rank one, with radius > 0
-    scale = where(unchanged_or_zero, 0.0, lam_plus / where(unchanged_or_zero, 1.0, 2.0 * radius))
-    shift = where(keep, 0.0, lam_minus)
-    factor = where(keep, 1.0, scale)
+    scale = xp.where(
+        unchanged_or_zero, 0.0, lam_plus / xp.where(unchanged_or_zero, 1.0, 2.0 * radius)
+    )
+    shift = xp.where(keep, 0.0, lam_minus)
+    factor = xp.where(keep, 1.0, scale)
     return factor * (s00 - shift), factor * s01, factor * (s11 - shift)
-
-
-def _where_float(condition: bool, if_true: float, if_false: float) -> float:
-    return if_true if condition else if_false
-
-
-def project_psd_2x2_floats(s00: float, s01: float, s11: float) -> tuple[float, float, float]:
-    """:func:`project_psd_2x2` of Python floats (``bool`` conditions, no numpy call)."""
-    return project_psd_2x2(s00, s01, s11, math.sqrt, _where_float)
 
 
 def project_psd(sigma: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -68,9 +52,7 @@ def project_psd(sigma: NDArray[np.float64]) -> NDArray[np.float64]:
     eigenvalues of the matrices that have any. PSD matrices are returned unchanged.
     """
     if sigma.shape[-1] == 2:
-        p00, p01, p11 = project_psd_2x2(
-            sigma[:, 0, 0], sigma[:, 0, 1], sigma[:, 1, 1], np.sqrt, np.where
-        )
+        p00, p01, p11 = project_psd_2x2(sigma[:, 0, 0], sigma[:, 0, 1], sigma[:, 1, 1])
         sigma[:, 0, 0], sigma[:, 1, 1] = p00, p11
         sigma[:, 0, 1] = sigma[:, 1, 0] = p01
         return sigma

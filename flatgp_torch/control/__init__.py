@@ -11,6 +11,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from flatgp_torch.control.clarabel import SocpFilter
     from flatgp_torch.control.clf import ClfDesign, integrator_chain, lqr_clf
     from flatgp_torch.control.controllers import (
         CONTROLLERS,
@@ -22,21 +23,20 @@ if TYPE_CHECKING:
         SocpController,
         make_controller,
     )
-    from flatgp_torch.control.socp import (
-        ExactFilter,
-        FilterSolution,
-        SocpFilter,
-        solve_filter,
-        solve_filter_batch,
-    )
+    from flatgp_torch.control.exact_filter import ExactFilter
+    from flatgp_torch.control.filter_base import FilterSolution
+    from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
+    from flatgp_torch.control.socp import solve_filter, solve_filter_batch
 
 _EXPORTS: dict[str, str] = {
     "ClfDesign": "flatgp_torch.control.clf",
     "integrator_chain": "flatgp_torch.control.clf",
     "lqr_clf": "flatgp_torch.control.clf",
-    "FilterSolution": "flatgp_torch.control.socp",
-    "SocpFilter": "flatgp_torch.control.socp",
-    "ExactFilter": "flatgp_torch.control.socp",
+    "FilterSolution": "flatgp_torch.control.filter_base",
+    "SocpFilter": "flatgp_torch.control.clarabel",
+    "ExactFilter": "flatgp_torch.control.exact_filter",
+    "FilterSettings": "flatgp_torch.control.settings",
+    "FILTER_METHODS": "flatgp_torch.control.settings",
     "solve_filter": "flatgp_torch.control.socp",
     "solve_filter_batch": "flatgp_torch.control.socp",
     "Controller": "flatgp_torch.control.controllers",
@@ -51,11 +51,13 @@ _EXPORTS: dict[str, str] = {
 
 __all__ = [
     "CONTROLLERS",
+    "FILTER_METHODS",
     "ClfDesign",
     "ClosedForm",
     "ConstrainedQP",
     "Controller",
     "ExactFilter",
+    "FilterSettings",
     "FilterSolution",
     "NominalLQR",
     "RobustLQR",

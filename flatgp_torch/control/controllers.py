@@ -51,7 +51,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from flatgp_torch.control.clf import ClfDesign
+from flatgp_torch.control.filter_base import filter_settings
 from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
+from flatgp_torch.control.settings import FILTER_METHODS, FilterMethod
 from flatgp_torch.systems.base import FlatSystem, check_input_bounds
 
 __all__ = [
@@ -67,7 +69,6 @@ __all__ = [
 
 Diagnostics = dict[str, float | str | bool]
 
-_METHODS = ("exact", "clarabel")
 _SATURATION_RTOL = 1e-9
 
 
@@ -155,10 +156,12 @@ def _check_nominal(nominal: Any) -> FlatSystem:
     return nominal
 
 
-def _check_method(method: str) -> str:
-    if method not in _METHODS:
-        raise ValueError(f"method must be one of {list(_METHODS)}, got {method!r}")
-    return method
+def _check_method(method: str | None) -> FilterMethod:
+    """``method`` (default: that of :class:`~flatgp_torch.control.settings.FilterSettings`)."""
+    resolved = filter_settings().method if method is None else method
+    if resolved not in FILTER_METHODS:
+        raise ValueError(f"method must be one of {list(FILTER_METHODS)}, got {resolved!r}")
+    return resolved
 
 
 def _check_positive(name: str, value: float) -> float:
@@ -317,27 +320,15 @@ class ConstrainedQP(Controller):
         posterior: Posterior,
         clf: ClfDesign,
         input_bounds: tuple[float, float] | None,
-        method: str = "exact",
+        method: FilterMethod | None = None,
     ) -> None:
         super().__init__(clf, input_bounds)
         self.posterior = _check_posterior(posterior)
         self.method = _check_method(method)
         if self.method == "clarabel":
-            self._build_problem()
+            from flatgp_torch.control.clarabel import BoundedQuadratic
 
-    def _build_problem(self) -> None:
-        import cvxpy as cp
-
-        self._u = cp.Variable()
-        self._a = cp.Parameter(nonneg=True)
-        self._b = cp.Parameter()
-        constraints = [self._u >= self.u_min] if math.isfinite(self.u_min) else []
-        constraints += [self._u <= self.u_max] if math.isfinite(self.u_max) else []
-        objective = cp.Minimize(self._a * cp.square(self._u) + self._b * self._u)
-        self._problem = cp.Problem(objective, constraints)
-        if not self._problem.is_dpp():
-            raise RuntimeError("the constrained QP must be DPP")
-        self._solver, self._solver_error = cp.CLARABEL, cp.SolverError
+            self._qp = BoundedQuadratic(self.u_min, self.u_max)
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
         form = _query(self.posterior, z)
@@ -347,16 +338,10 @@ class ConstrainedQP(Controller):
         if self.method == "exact" or not math.isfinite(exact.u):
             return exact
         clipped = min(max(exact.u, self.u_min), self.u_max)
-        a, b = form.objective_14(v_des)
-        self._a.value, self._b.value = a, b
-        try:
-            self._problem.solve(solver=self._solver)
-        except self._solver_error:
-            return Decision(clipped, "fallback:solver_error", fallback=True)
-        status = str(self._problem.status)
-        if status != "optimal" or self._u.value is None:
+        u, status = self._qp.solve(*form.objective_14(v_des))
+        if u is None:
             return Decision(clipped, f"fallback:{status}", fallback=True)
-        return Decision(float(self._u.value), status)
+        return Decision(u, status)
 
 
 class SocpController(Controller):
@@ -383,26 +368,29 @@ class SocpController(Controller):
         posterior: Posterior,
         clf: ClfDesign,
         input_bounds: tuple[float, float] | None = None,
-        beta_half: float = 2.0,
-        rho: float = 625.0,
-        method: str = "exact",
+        beta_half: float | None = None,
+        rho: float | None = None,
+        method: FilterMethod | None = None,
     ) -> None:
-        from flatgp_torch.control import socp
-
         super().__init__(clf, input_bounds)
         self.posterior = _check_posterior(posterior)
         self.method = _check_method(method)
-        solver = socp.SocpFilter if self.method == "clarabel" else socp.ExactFilter
-        self._filter = solver(u_min=self.u_min, u_max=self.u_max, beta_half=beta_half, rho=rho)
-        self.beta_half, self.rho = self._filter.beta_half, self._filter.rho  # validated there
+        settings = filter_settings(
+            u_min=self.u_min, u_max=self.u_max, beta_half=beta_half, rho=rho, method=self.method
+        )
+        if self.method == "clarabel":
+            from flatgp_torch.control.clarabel import SocpFilter as solver
+        else:
+            from flatgp_torch.control.exact_filter import ExactFilter as solver
+        self._filter = solver(settings)
+        self.settings = settings
+        self.beta_half, self.rho = settings.beta_half, settings.rho
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
         form = _query(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
-        solution = self._filter.solve_floats(
-            form.c0, form.c1, form.s00, form.s01, form.s11, v_des=v_des, v_nom=v_des, w=w, h=h
-        )
+        solution = self._filter.solve_form(form, v_des=v_des, v_nom=v_des, w=w, h=h)
         return Decision(solution.u, solution.status, solution.d, solution.fallback)
 
 

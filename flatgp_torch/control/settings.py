@@ -63,7 +63,7 @@ class FilterSettings:
             u_min, u_max = (float(b) for b in self.input_bounds)
             if math.isnan(u_min) or math.isnan(u_max) or u_min > u_max:
                 raise ValueError(
-                    f"input_bounds must satisfy u_min <= u_max, got {self.input_bounds!r}"
+                    f"u_min must be <= u_max and not NaN, got input_bounds={self.input_bounds!r}"
                 )
             object.__setattr__(self, "input_bounds", (u_min, u_max))
         object.__setattr__(self, "beta_half", float(self.beta_half))

@@ -44,7 +44,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.blas import dtrmm
 from scipy.linalg.lapack import dtrtri
 
-from flatgp_torch._psd import project_psd, project_psd_2x2_floats
+from flatgp_torch._array import SCALAR_MATH
+from flatgp_torch._psd import project_psd, project_psd_2x2
 from flatgp_torch.gp.np_kernels import (
     StationaryKernel,
     profile_of_squared_distance,
@@ -303,7 +304,7 @@ class AffinePosterior:
         if self._m == 1:
             (g00, g01), (_, g11) = gram.tolist()
             v0, v1 = self._prior_variances
-            p00, p01, p11 = project_psd_2x2_floats(v0 - g00, -g01, v1 - g11)
+            p00, p01, p11 = project_psd_2x2(v0 - g00, -g01, v1 - g11, SCALAR_MATH)
             return np.array(c), np.array([[p00, p01], [p01, p11]])
         return np.array(c), project_psd((self._prior_covariance - gram)[None])[0]
 

@@ -250,7 +250,7 @@ def test_persistent_exact_filter_satisfies_kkt(problems):
 
 
 @pytest.mark.parametrize("solver", [ExactFilter, SocpFilter])
-def test_solve_floats_equals_solve(problems, solver):
+def test_solve_form_equals_solve(problems, solver):
     """The controllers' float entry point gives the bits of solve() on the same data (two
     instances fed the same sequence: Clarabel's result can depend on the previous solve)."""
     instance, twin = solver(u_min=-2.0, u_max=3.0), solver(u_min=-2.0, u_max=3.0)
@@ -259,9 +259,8 @@ def test_solve_floats_equals_solve(problems, solver):
         c, sigma = problems["c"][i], problems["Sigma"][i]
         data = {f: float(problems[f][i]) for f in ("v_des", "v_nom", "w", "h")}
         expected = instance.solve(c, sigma, **data)
-        got = twin.solve_floats(
-            *c.tolist(), sigma[0, 0], 0.5 * (sigma[0, 1] + sigma[1, 0]), sigma[1, 1], **data
-        )
+        form = (*c.tolist(), sigma[0, 0], 0.5 * (sigma[0, 1] + sigma[1, 0]), sigma[1, 1])
+        got = twin.solve_form(tuple(map(float, form)), **data)
         assert (got.u, got.d, got.status) == (expected.u, expected.d, expected.status)
 
 

@@ -14,7 +14,8 @@ import safetensors.numpy
 import torch
 from gpytorch.means import ConstantMean
 
-from flatgp_torch._psd import project_psd, project_psd_2x2_floats
+from flatgp_torch._array import SCALAR_MATH
+from flatgp_torch._psd import project_psd, project_psd_2x2
 from flatgp_torch.gp.export import export_posterior
 from flatgp_torch.gp.means import AffineMean
 from flatgp_torch.gp.np_kernels import StationaryKernel
@@ -190,7 +191,7 @@ def test_2x2_projection_is_the_eigen_projection_for_floats_and_arrays():
     projected = project_psd(sigma.copy())
     scale = np.abs(sigma).max(axis=(1, 2))[:, None, None]
     assert np.all(np.abs(projected - truth) <= 1e-14 * scale)
-    floats = np.array([project_psd_2x2_floats(s[0, 0], s[0, 1], s[1, 1]) for s in sigma])
+    floats = np.array([project_psd_2x2(s[0, 0], s[0, 1], s[1, 1], SCALAR_MATH) for s in sigma])
     np.testing.assert_array_equal(floats, projected[:, [0, 0, 1], [0, 1, 1]])
     assert np.all(np.linalg.eigvalsh(projected)[:, 0] >= -1e-15 * scale[:, 0, 0])
 

@@ -1,0 +1,208 @@
+r"""What every stability-filter solver shares: :class:`FilterSolution`, its statuses, :class:`OneStepFilter`.
+
+A :class:`OneStepFilter` is built from a :class:`~flatgp_torch.control.settings.FilterSettings`
+(validated there, the single owner of the defaults) and solves one filter problem per
+:meth:`OneStepFilter.solve`: the data are reduced to
+:class:`~flatgp_torch.control.filter_coefficients.FilterCoefficients` on Python floats,
+non-finite data fall back, and the subclass solves the finite problem. The statuses are listed
+in :mod:`flatgp_torch.control.socp`.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from flatgp_torch._array import SCALAR_MATH
+from flatgp_torch.control.filter_coefficients import (
+    FilterCoefficients,
+    clf_excess,
+    filter_coefficients,
+)
+from flatgp_torch.control.settings import FilterSettings
+
+__all__ = [
+    "FilterSolution",
+    "OneStepFilter",
+    "all_finite",
+    "check_affine_form",
+    "clipped_closed_form",
+    "filter_settings",
+    "slack",
+]
+
+STATUS_OPTIMAL = "optimal"
+STATUS_INACCURATE = "optimal_inaccurate"
+RETRIED_SUFFIX = "_retried"
+FALLBACK_NONFINITE_INPUT = "fallback:nonfinite_input"
+FALLBACK_NO_INPUT_EFFECT = "fallback:no_input_effect"
+FALLBACK_SOLVER_ERROR = "fallback:solver_error"
+FALLBACK_NONFINITE_SOLUTION = "fallback:nonfinite_solution"
+FALLBACK_NO_CONVERGENCE = "fallback:no_convergence"
+
+
+@dataclass(frozen=True)
+class FilterSolution:
+    """Result of the stability filter.
+
+    Attributes:
+        u: the input (a float; an ``(B,)`` array from :func:`solve_filter_batch`), within bounds.
+        d: the CLF slack :math:`d` (0 when the probabilistic CLF condition holds).
+        status: see the module docstring (a tuple of ``B`` strings for a batch).
+        solve_time_s: wall time of the whole decision (data preparation, solve, fallback),
+            ``time.perf_counter``; for a batch, the time of the whole batch.
+    """
+
+    u: float | NDArray[np.float64]
+    d: float | NDArray[np.float64]
+    status: str | tuple[str, ...]
+    solve_time_s: float
+
+    @property
+    def fallback(self) -> bool | NDArray[np.bool_]:
+        """Whether the fallback input was used."""
+        if isinstance(self.status, str):
+            return self.status.startswith("fallback")
+        return np.array([s.startswith("fallback") for s in self.status], dtype=bool)
+
+
+def check_affine_form(
+    c: ArrayLike, sigma: ArrayLike, batched: bool
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``c`` and ``Sigma`` as float arrays of shapes ``(2,)``, ``(2, 2)`` (or ``(B, 2)``, ``(B, 2, 2)``)."""
+    c = np.asarray(c, dtype=np.float64)
+    sigma = np.asarray(sigma, dtype=np.float64)
+    if c.shape[-1:] != (2,):
+        raise ValueError(
+            f"the filter supports one input (m = 1): c must have shape (..., 2), got {c.shape}"
+        )
+    batch = c.shape[:1] if batched else ()
+    if c.shape != (*batch, 2) or sigma.shape != (*batch, 2, 2):
+        raise ValueError(
+            f"expected c {(*batch, 2)} and Sigma {(*batch, 2, 2)}, got {c.shape} and {sigma.shape}"
+        )
+    return c, sigma
+
+
+def clipped_closed_form(coef: FilterCoefficients, u_min: Any, u_max: Any, xp: Any) -> Any:
+    """The closed form of eq. (14) clipped to the bounds, or 0 clipped if it is not finite."""
+    closed_form = -coef.qb / (2.0 * xp.where(coef.qa > 0.0, coef.qa, math.nan))
+    target = xp.where(xp.isfinite(closed_form), closed_form, 0.0)
+    return xp.minimum(xp.maximum(target, u_min), u_max)
+
+
+def all_finite(coef: FilterCoefficients, xp: Any) -> Any:
+    finite = True
+    for value in coef:
+        finite = finite & xp.isfinite(value)
+    return finite
+
+
+def slack(coef: FilterCoefficients, u: float) -> float:
+    r"""The optimal slack of input ``u``, :math:`d = \max(g(u), 0)`."""
+    return max(clf_excess(coef, u, SCALAR_MATH), 0.0)
+
+
+def filter_settings(settings: FilterSettings | None = None, **overrides: Any) -> FilterSettings:
+    r"""``settings`` (default :class:`FilterSettings()`) with the given non-``None`` overrides.
+
+    ``overrides`` are ``beta_half``, ``rho``, ``method`` and ``u_min`` / ``u_max`` (which
+    replace ``input_bounds``, the missing one taken from ``settings``); validated by
+    :class:`FilterSettings`.
+    """
+    base = FilterSettings() if settings is None else settings
+    changes = {k: v for k, v in overrides.items() if v is not None and k not in ("u_min", "u_max")}
+    u_min, u_max = overrides.get("u_min"), overrides.get("u_max")
+    if u_min is not None or u_max is not None:
+        changes["input_bounds"] = (
+            base.u_min if u_min is None else u_min,
+            base.u_max if u_max is None else u_max,
+        )
+    return replace(base, **changes) if changes else base
+
+
+class OneStepFilter(abc.ABC):
+    r"""What :class:`~flatgp_torch.control.exact_filter.ExactFilter` and
+    :class:`~flatgp_torch.control.clarabel.SocpFilter` share.
+
+    Args:
+        settings: the filter settings (default :class:`FilterSettings()`); its ``method`` is
+            ignored (the class is the method).
+        u_min, u_max, beta_half, rho: overrides of ``settings`` (``None``: keep).
+
+    A :meth:`solve` reduces the data to
+    :class:`~flatgp_torch.control.filter_coefficients.FilterCoefficients` (Python floats), falls
+    back on non-finite data and hands finite coefficients to the subclass's :meth:`_solve_finite`.
+    """
+
+    def __init__(
+        self,
+        settings: FilterSettings | None = None,
+        *,
+        u_min: float | None = None,
+        u_max: float | None = None,
+        beta_half: float | None = None,
+        rho: float | None = None,
+    ) -> None:
+        self.settings = filter_settings(
+            settings, u_min=u_min, u_max=u_max, beta_half=beta_half, rho=rho
+        )
+        self.u_min, self.u_max = self.settings.u_min, self.settings.u_max
+        self.beta_half, self.rho = self.settings.beta_half, self.settings.rho
+
+    def solve(
+        self, c: ArrayLike, Sigma: ArrayLike, *, v_des: float, v_nom: float, w: float, h: float
+    ) -> FilterSolution:
+        r"""Solve the filter for one affine form ``c`` (2,), ``Sigma`` (2, 2); never raises on data.
+
+        ``Sigma`` is symmetrised, :math:`\Sigma_{01} \leftarrow (\Sigma_{01} + \Sigma_{10}) / 2`.
+        """
+        start = time.perf_counter()
+        c, sigma = check_affine_form(c, Sigma, batched=False)
+        (c0, c1), ((s00, s01), (s10, s11)) = c.tolist(), sigma.tolist()  # Python floats: fast path
+        return self.solve_form(
+            (c0, c1, s00, 0.5 * (s01 + s10), s11),
+            v_des=float(v_des), v_nom=float(v_nom), w=float(w), h=float(h), start=start,
+        )  # fmt: skip
+
+    def solve_form(
+        self,
+        form: tuple[float, float, float, float, float],
+        *,
+        v_des: float,
+        v_nom: float,
+        w: float,
+        h: float,
+        start: float | None = None,
+    ) -> FilterSolution:
+        r""":meth:`solve` for an affine form already checked and given as Python floats.
+
+        ``form`` is :math:`(c_0, c_1, \Sigma_{00}, \Sigma_{01}, \Sigma_{11})`, e.g. a
+        :class:`~flatgp_torch.control.affine_form.AffineForm`; every entry and argument must be a
+        ``float``. ``start`` is the ``perf_counter`` the reported time counts from (default: now).
+        """
+        start = time.perf_counter() if start is None else start
+        c0, c1, s00, s01, s11 = form
+        coef = filter_coefficients(
+            c0, c1, s00, s01, s11, v_des=v_des, v_nom=v_nom, w=w, h=h,
+            beta_half=self.beta_half, rho=self.rho, xp=SCALAR_MATH,
+        )  # fmt: skip
+        if not all_finite(coef, SCALAR_MATH):
+            return self._fallback(coef, FALLBACK_NONFINITE_INPUT, start)
+        return self._solve_finite(coef, start)
+
+    @abc.abstractmethod
+    def _solve_finite(self, coef: FilterCoefficients, start: float) -> FilterSolution:
+        """The solution for finite ``coef``; ``start`` is the ``perf_counter`` at the call."""
+
+    def _fallback(self, coef: FilterCoefficients, status: str, start: float) -> FilterSolution:
+        """The clipped closed form of (14) and the slack it needs (NaN for non-finite data)."""
+        u = float(clipped_closed_form(coef, self.u_min, self.u_max, SCALAR_MATH))
+        d = slack(coef, u) if all_finite(coef, SCALAR_MATH) else math.nan
+        return FilterSolution(u, d, status, time.perf_counter() - start)

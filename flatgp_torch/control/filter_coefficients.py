@@ -1,0 +1,145 @@
+r"""The filter problem reduced to a few coefficients, for the exact solver and Clarabel alike.
+
+With the affine form :math:`\mu(u) = c_0 + c_1 u`, :math:`\sigma^2(u) = [1, u]\,\Sigma\,[1, u]^\top`
+and the CLF terms :math:`w, h`, the objective of filter (17) at its optimal slack is
+
+.. math::
+
+    J(u) = q_a u^2 + q_b u + q_c + \rho \max(g(u), 0)^2, \qquad
+    g(u) = k u + s \sigma(u) + g_0,
+
+    q_a = c_1^2 + \Sigma_{11}, \quad q_b = 2 c_1 (c_0 - v_{des}) + 2 \Sigma_{01}, \quad
+    k = 2 w c_1, \; s = 2 |w| \beta^{1/2}, \; g_0 = 2 w (c_0 - v_{nom}) - h,
+
+with :math:`\sigma(u) = \lVert R [1, u]^\top \rVert` for the closed-form factor :math:`R^\top R = \Sigma`
+of the PSD-projected :math:`\Sigma`. Every function takes ``xp``: numpy for arrays (a batch) or
+:data:`~flatgp_torch._array.SCALAR_MATH` for Python floats (one control step).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from flatgp_torch._psd import project_psd_2x2
+
+__all__ = [
+    "FilterCoefficients",
+    "clf_excess",
+    "filter_coefficients",
+    "filter_objective",
+    "residuals",
+    "sqrt_factor_2x2",
+]
+
+_SINGULAR_TOL = 16.0 * float(np.finfo(np.float64).eps)
+
+
+class FilterCoefficients(NamedTuple):
+    r"""The filter problem reduced to :math:`J(u) = q_a u^2 + q_b u + q_c + \rho \max(g, 0)^2`.
+
+    :math:`g(u) = k u + s \sigma(u) + g_0` with :math:`\sigma(u) = \lVert R [1, u]^\top \rVert_2`,
+    :math:`R = [[r_{00}, r_{01}], [r_{10}, r_{11}]]` the factor of the PSD-projected :math:`\Sigma`
+    from :func:`sqrt_factor_2x2`.
+    """
+
+    qa: Any
+    qb: Any
+    qc: Any
+    r00: Any
+    r01: Any
+    r10: Any
+    r11: Any
+    k: Any
+    s: Any
+    g0: Any
+    rho: Any
+
+
+def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> tuple[Any, Any, Any, Any]:
+    r"""A factor :math:`R` with :math:`R^\top R = \Sigma` of a PSD :math:`2 \times 2` matrix, in closed form.
+
+    A Cholesky factor pivoted on the larger diagonal entry, so that it exists for every PSD
+    :math:`\Sigma` (singular, :math:`\Sigma_{11} \to 0` or :math:`\Sigma_{00} \to 0`) without
+    dividing by a small pivot. With :math:`\delta = \det\Sigma = \lambda_{min}\lambda_{max}`, set to
+    0 when :math:`\lambda_{min} \le 16 \epsilon\, \lambda_{max}` (:math:`\delta \le 16 \epsilon\,
+    \lambda_{max}^2`): an eigenvalue below the rounding level of :math:`\Sigma`'s entries is the
+    rounding of a zero, so that a numerically rank-one :math:`\Sigma` has an exact kink:
+
+    .. math::
+
+        \Sigma_{11} \ge \Sigma_{00}:\; R = \begin{bmatrix} \Sigma_{01}/\sqrt{\Sigma_{11}} &
+        \sqrt{\Sigma_{11}} \\ \sqrt{\delta / \Sigma_{11}} & 0 \end{bmatrix}, \qquad
+        \text{else}\; R = \begin{bmatrix} \sqrt{\Sigma_{00}} & \Sigma_{01}/\sqrt{\Sigma_{00}} \\
+        0 & \sqrt{\delta / \Sigma_{00}} \end{bmatrix}.
+
+    :math:`\sigma(u) = \lVert R [1, u]^\top \rVert` is then a sum of squares, free of the
+    cancellation of :math:`\Sigma_{00} + 2 \Sigma_{01} u + \Sigma_{11} u^2` near a kink.
+    Returns ``(r00, r01, r10, r11)``.
+    """
+    pivot_on_u = s11 >= s00
+    pivot = xp.where(pivot_on_u, s11, s00)
+    nonzero = pivot > 0.0
+    safe_pivot = xp.where(nonzero, pivot, 1.0)
+    root = xp.sqrt(xp.maximum(pivot, 0.0))
+    off_diagonal = xp.where(nonzero, s01 / xp.sqrt(safe_pivot), 0.0)
+    lam_max = 0.5 * (s00 + s11) + xp.sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
+    det = s00 * s11 - s01 * s01
+    det = xp.where(det <= _SINGULAR_TOL * lam_max * lam_max, 0.0, det)
+    rest = xp.sqrt(det / safe_pivot)
+    return (
+        xp.where(pivot_on_u, off_diagonal, root),
+        xp.where(pivot_on_u, root, off_diagonal),
+        xp.where(pivot_on_u, rest, 0.0),
+        xp.where(pivot_on_u, 0.0, rest),
+    )
+
+
+def filter_coefficients(
+    c0: Any,
+    c1: Any,
+    s00: Any,
+    s01: Any,
+    s11: Any,
+    *,
+    v_des: Any,
+    v_nom: Any,
+    w: Any,
+    h: Any,
+    beta_half: float,
+    rho: float,
+    xp: Any,
+) -> FilterCoefficients:
+    """Reduce the filter data (``c``, the PSD-projected ``Sigma``, ...) to :class:`FilterCoefficients`."""
+    projected = project_psd_2x2(s00, s01, s11, xp)
+    r00, r01, r10, r11 = sqrt_factor_2x2(*projected, xp=xp)
+    offset = c0 - v_des
+    qa = c1 * c1 + r01 * r01 + r11 * r11
+    qb = 2.0 * (c1 * offset + r00 * r01 + r10 * r11)
+    qc = offset * offset + r00 * r00 + r10 * r10
+    k = 2.0 * w * c1
+    s = 2.0 * abs(w) * beta_half
+    g0 = 2.0 * w * (c0 - v_nom) - h
+    return FilterCoefficients(qa, qb, qc, r00, r01, r10, r11, k, s, g0, rho)  # positional: faster
+
+
+def residuals(coef: FilterCoefficients, u: Any) -> tuple[Any, Any]:
+    """The two components of :math:`R [1, u]^\top`."""
+    return coef.r00 + coef.r01 * u, coef.r10 + coef.r11 * u
+
+
+def _sigma(coef: FilterCoefficients, u: Any, xp: Any) -> Any:
+    first, second = residuals(coef, u)
+    return xp.sqrt(first * first + second * second)
+
+
+def clf_excess(coef: FilterCoefficients, u: Any, xp: Any) -> Any:
+    r""":math:`g(u)`: by how much input ``u`` violates the probabilistic CLF condition (16)."""
+    return coef.k * u + coef.s * _sigma(coef, u, xp) + coef.g0
+
+
+def filter_objective(coef: FilterCoefficients, u: Any, xp: Any) -> Any:
+    r""":math:`J(u) = q(u) + \rho \max(g(u), 0)^2`, the filter objective at the optimal slack."""
+    excess = xp.maximum(clf_excess(coef, u, xp), 0.0)
+    return (coef.qa * u + coef.qb) * u + coef.qc + coef.rho * excess * excess
