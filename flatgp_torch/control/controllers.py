@@ -41,20 +41,29 @@ Example:
 
 from __future__ import annotations
 
-import abc
 import inspect
 import math
-from time import perf_counter
-from typing import Any, ClassVar, NamedTuple, Protocol
+from typing import Any, ClassVar
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from flatgp_torch.control.clf import ClfDesign
+from flatgp_torch.control.controller_base import (
+    Controller,
+    Decision,
+    Diagnostics,
+    Posterior,
+    check_method,
+    check_nominal,
+    check_positive,
+    check_posterior,
+    query_affine_form,
+    theorem_1,
+)
 from flatgp_torch.control.filter_base import filter_settings
 from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
-from flatgp_torch.control.settings import FILTER_METHODS, FilterMethod
-from flatgp_torch.systems.base import FlatSystem, check_input_bounds
+from flatgp_torch.control.settings import FilterMethod
+from flatgp_torch.systems.base import FlatSystem
 
 __all__ = [
     "CONTROLLERS",
@@ -62,199 +71,11 @@ __all__ = [
     "ConstrainedQP",
     "Controller",
     "NominalLQR",
+    "Posterior",
     "RobustLQR",
     "SocpController",
     "make_controller",
 ]
-
-Diagnostics = dict[str, float | str | bool]
-
-_SATURATION_RTOL = 1e-9
-
-
-class Reference(Protocol):
-    def flat(self, t: float, n: int) -> tuple[Any, Any]: ...
-
-
-class Posterior(Protocol):
-    def affine_form(self, z: Any) -> tuple[Any, Any]: ...
-
-
-class AffineForm(NamedTuple):
-    r"""One query of the posterior: :math:`\mathrm{mean}(u) = c_0 + c_1 u`,
-    :math:`\mathrm{var}(u) = s_{00} + 2 s_{01} u + s_{11} u^2`.
-
-    The entries as Python floats (the per-step path: no numpy call on 2-element arrays).
-    """
-
-    c0: float
-    c1: float
-    s00: float
-    s01: float
-    s11: float
-
-    def objective_14(self, v_des: float) -> tuple[float, float]:
-        r"""Coefficients :math:`(a, b)` of objective (14), :math:`a u^2 + b u`,
-
-        .. math:: a = \gamma_2^2 + \gamma_5, \qquad b = 2 \gamma_1 \gamma_2 - 2 \gamma_2 v_{des}
-            + \gamma_4 .
-        """
-        c1 = self.c1
-        return c1 * c1 + self.s11, 2.0 * (self.c0 * c1 - c1 * v_des + self.s01)
-
-
-class Decision(NamedTuple):
-    """What a controller decided at one step, before the loop-safety layer."""
-
-    u: float
-    status: str
-    slack: float = 0.0
-    fallback: bool = False
-    extras: Diagnostics | None = None
-
-
-def _query(posterior: Posterior, z: np.ndarray) -> AffineForm | None:
-    """The affine form at ``z`` for one input, or ``None`` if it is not finite."""
-    c, sigma = posterior.affine_form(z)
-    c = np.asarray(c, dtype=np.float64)
-    sigma = np.asarray(sigma, dtype=np.float64)
-    if c.shape != (2,) or sigma.shape != (2, 2):
-        raise ValueError(
-            f"posterior.affine_form(z) must return c (2,) and Sigma (2, 2) for one input, got "
-            f"{c.shape} and {sigma.shape}"
-        )
-    (c0, c1), ((s00, s01), (s10, s11)) = c.tolist(), sigma.tolist()
-    if not all(map(math.isfinite, (c0, c1, s00, s01, s10, s11))):
-        return None
-    return AffineForm(c0, c1, s00, 0.5 * (s01 + s10), s11)
-
-
-def _theorem_1(form: AffineForm, v_des: float) -> Decision:
-    r"""The unconstrained minimiser :math:`-b / 2a` of (14); NaN without input effect (:math:`a = 0`).
-
-    The base class clips it to the bounds, which makes it the bound-constrained minimiser too: a
-    1-D convex quadratic attains its constrained minimum at the projection of the unconstrained
-    one.
-    """
-    a, b = form.objective_14(v_des)
-    if not a > 0.0:
-        return Decision(math.nan, "no_input_effect")
-    return Decision(-b / (2.0 * a), "optimal")
-
-
-def _check_posterior(posterior: Any) -> Posterior:
-    if not callable(getattr(posterior, "affine_form", None)):
-        raise TypeError(
-            f"posterior must provide affine_form(z) -> (c, Sigma), got {type(posterior).__name__}"
-        )
-    return posterior
-
-
-def _check_nominal(nominal: Any) -> FlatSystem:
-    if not isinstance(nominal, FlatSystem):
-        raise TypeError(f"nominal must be a FlatSystem, got {type(nominal).__name__}")
-    return nominal
-
-
-def _check_method(method: str | None) -> FilterMethod:
-    """``method`` (default: that of :class:`~flatgp_torch.control.settings.FilterSettings`)."""
-    resolved = filter_settings().method if method is None else method
-    if resolved not in FILTER_METHODS:
-        raise ValueError(f"method must be one of {list(FILTER_METHODS)}, got {resolved!r}")
-    return resolved
-
-
-def _check_positive(name: str, value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return value
-
-
-class Controller(abc.ABC):
-    """Tracking controller: ``compute(t, z_hat, reference) -> (u, diagnostics)``.
-
-    Subclasses implement :meth:`decide`; this base class owns the outer loop, the timing, the
-    saturation and the fallback (hold the previous input) described in the module docstring.
-
-    Args:
-        clf: the LQR gain and CLF of the flat error dynamics.
-        input_bounds: ``(u_min, u_max)`` (``±inf`` allowed) or ``None`` for unbounded.
-    """
-
-    name: ClassVar[str]
-
-    def __init__(self, clf: ClfDesign, input_bounds: tuple[float, float] | None = None) -> None:
-        if not isinstance(clf, ClfDesign):
-            raise TypeError(f"clf must be a ClfDesign, got {type(clf).__name__}")
-        self.clf = clf
-        self.input_bounds = check_input_bounds(input_bounds)
-        self.u_min, self.u_max = self.input_bounds or (-math.inf, math.inf)
-        self.fallback_count = 0
-        self._held_input = 0.0
-        self._state_shape = (clf.n,)
-        # An input within these distances of a finite bound is on it (never, for an infinite one).
-        self._lower_reach, self._upper_reach = (
-            _SATURATION_RTOL * (1.0 + abs(bound)) if math.isfinite(bound) else -math.inf
-            for bound in (self.u_min, self.u_max)
-        )
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(input_bounds={self.input_bounds!r})"
-
-    def reset(self) -> None:
-        """Forget the held input and the fallback count (call before a new rollout)."""
-        self.fallback_count = 0
-        self._held_input = 0.0
-
-    @abc.abstractmethod
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        r"""The input for flat state ``z`` and desired flat input ``v_des``.
-
-        ``w`` :math:`= e^\top P B` and ``h`` :math:`= e^\top (S - c_3 P) e` are the CLF terms
-        of the tracking error :math:`e` (:meth:`ClfDesign.step_terms`), all finite.
-        """
-
-    def compute(
-        self, t: float, z_hat: ArrayLike, reference: Reference
-    ) -> tuple[float, Diagnostics]:
-        """Input and diagnostics at time ``t`` for the estimated flat state ``z_hat`` (n,)."""
-        z = np.asarray(z_hat, dtype=np.float64)
-        if z.shape != self._state_shape:
-            raise ValueError(f"z_hat must have shape {self._state_shape}, got {z.shape}")
-        z_ref, v_ref = reference.flat(t, self.clf.n)
-        if np.shape(z_ref) != self._state_shape:
-            raise ValueError(
-                f"reference z_ref must have shape {self._state_shape}, got {np.shape(z_ref)}"
-            )
-        start = perf_counter()
-        e = z - z_ref
-        if all(map(math.isfinite, e.tolist())):  # ~3x cheaper than np.isfinite(e).all() for one e
-            v_des, w, h = self.clf.step_terms(e, v_ref)
-        else:
-            v_des = w = h = math.nan
-        if math.isfinite(v_des):
-            decision = self.decide(z, v_des, w, h)
-        else:
-            decision = Decision(math.nan, "nonfinite_state")
-        u, status, fallback = decision.u, decision.status, decision.fallback
-        if not math.isfinite(u):
-            u, status, fallback = self._held_input, f"{status}:hold", True
-        u = min(max(u, self.u_min), self.u_max)
-        elapsed = perf_counter() - start
-        self._held_input = u
-        self.fallback_count += fallback
-        diagnostics: Diagnostics = {
-            "solve_time_s": elapsed,
-            "status": status,
-            "slack": decision.slack,
-            "fallback": fallback,
-            "v_des": v_des,
-            "saturated": u - self.u_min <= self._lower_reach or self.u_max - u <= self._upper_reach,
-        }
-        if decision.extras:
-            diagnostics.update(decision.extras)
-        return u, diagnostics
 
 
 class NominalLQR(Controller):
@@ -269,7 +90,7 @@ class NominalLQR(Controller):
         self, nominal: FlatSystem, clf: ClfDesign, input_bounds: tuple[float, float] | None = None
     ) -> None:
         super().__init__(clf, input_bounds)
-        self.nominal = _check_nominal(nominal)
+        self.nominal = check_nominal(nominal)
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
         return Decision(float(self.nominal.inverse(z, v_des)), "ok")
@@ -293,13 +114,13 @@ class ClosedForm(Controller):
         self, posterior: Posterior, clf: ClfDesign, input_bounds: tuple[float, float] | None = None
     ) -> None:
         super().__init__(clf, input_bounds)
-        self.posterior = _check_posterior(posterior)
+        self.posterior = check_posterior(posterior)
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        form = _query(self.posterior, z)
+        form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
-        return _theorem_1(form, v_des)
+        return theorem_1(form, v_des)
 
 
 class ConstrainedQP(Controller):
@@ -323,18 +144,18 @@ class ConstrainedQP(Controller):
         method: FilterMethod | None = None,
     ) -> None:
         super().__init__(clf, input_bounds)
-        self.posterior = _check_posterior(posterior)
-        self.method = _check_method(method)
+        self.posterior = check_posterior(posterior)
+        self.method = check_method(method)
         if self.method == "clarabel":
             from flatgp_torch.control.clarabel import BoundedQuadratic
 
             self._qp = BoundedQuadratic(self.u_min, self.u_max)
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        form = _query(self.posterior, z)
+        form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
-        exact = _theorem_1(form, v_des)
+        exact = theorem_1(form, v_des)
         if self.method == "exact" or not math.isfinite(exact.u):
             return exact
         clipped = min(max(exact.u, self.u_min), self.u_max)
@@ -373,8 +194,8 @@ class SocpController(Controller):
         method: FilterMethod | None = None,
     ) -> None:
         super().__init__(clf, input_bounds)
-        self.posterior = _check_posterior(posterior)
-        self.method = _check_method(method)
+        self.posterior = check_posterior(posterior)
+        self.method = check_method(method)
         settings = filter_settings(
             u_min=self.u_min, u_max=self.u_max, beta_half=beta_half, rho=rho, method=self.method
         )
@@ -387,7 +208,7 @@ class SocpController(Controller):
         self.beta_half, self.rho = settings.beta_half, settings.rho
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        form = _query(self.posterior, z)
+        form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
         solution = self._filter.solve_form(form, v_des=v_des, v_nom=v_des, w=w, h=h)
@@ -428,13 +249,13 @@ class RobustLQR(Controller):
         boundary_layer: float = 0.0,
     ) -> None:
         super().__init__(clf, input_bounds)
-        self.posterior = _check_posterior(posterior)
-        self.nominal = _check_nominal(nominal)
+        self.posterior = check_posterior(posterior)
+        self.nominal = check_nominal(nominal)
         if not 0.0 < delta < 1.0:
             raise ValueError(f"delta must lie in (0, 1), got {delta!r}")
         self.delta = float(delta)
         self.probability = math.sqrt(1.0 - self.delta)
-        self.max_bound = _check_positive("max_bound", max_bound)
+        self.max_bound = check_positive("max_bound", max_bound)
         if not (math.isfinite(boundary_layer) and boundary_layer >= 0.0):
             raise ValueError(f"boundary_layer must be finite and >= 0, got {boundary_layer!r}")
         self.boundary_layer = float(boundary_layer)
@@ -445,7 +266,7 @@ class RobustLQR(Controller):
         return float(np.sign(w))
 
     def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        form = _query(self.posterior, z)
+        form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
         alpha_hat, beta_hat = self.nominal.alpha_beta_of_floats(z.tolist())

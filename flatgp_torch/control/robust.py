@@ -124,7 +124,7 @@ class FlatInputPrediction:
     def from_affine_form(
         cls, c: ArrayLike, sigma: ArrayLike, *, u: float, nominal_beta: float, v_target: float
     ) -> FlatInputPrediction:
-        r"""Build the expansion from an affine form ``(c, Sigma)`` (DESIGN §2) at input ``u``.
+        r"""Build the expansion from an affine form ``(c, Sigma)`` at input ``u``.
 
         ``nominal_beta`` is :math:`\hat\beta(z)` of the nominal inverse that turns commanded flat
         inputs into plant inputs; ``v_target`` the flat input the command should produce.
