@@ -37,11 +37,40 @@ def gammas(c, sigma):
     return c[..., 0], c[..., 1], sigma[..., 0, 0], 2 * sigma[..., 0, 1], sigma[..., 1, 1]
 
 
+def two_product(a, b):
+    """``a * b`` as the sum of two floats, exactly (Dekker's algorithm, Veltkamp splitting)."""
+
+    def split(x):
+        scaled = 134217729.0 * x  # 2^27 + 1
+        high = scaled - (scaled - x)
+        return high, x - high
+
+    product = a * b
+    (a_high, a_low), (b_high, b_low) = split(a), split(b)
+    error = ((a_high * b_high - product) + a_high * b_low + a_low * b_high) + a_low * b_low
+    return product, error
+
+
+def accurate_determinant(sigma):
+    """det of symmetric 2x2 ``sigma`` to a few ulps of itself, however much s00 s11 - s01^2 cancels."""
+    p1, e1 = two_product(sigma[..., 0, 0], sigma[..., 1, 1])
+    p2, e2 = two_product(sigma[..., 0, 1], sigma[..., 0, 1])
+    return (p1 - p2) + (e1 - e2)
+
+
 def std_and_slope(p, u):
-    """sqrt(var(u)) and d sqrt(var) / du (0 where var = 0) from the eigen-decomposition of Sigma."""
+    """sqrt(var(u)) and d sqrt(var) / du (0 where var = 0) from the eigen-decomposition of Sigma.
+
+    The smaller eigenvalue is det(Sigma) / lambda_max with the determinant computed exactly:
+    eigh's own is accurate only to ~eps lambda_max, which near a kink of sqrt(var) (var dominated
+    by the small eigenvalue) is a relative error far above the KKT tolerance.
+    """
     eigenvalues, eigenvectors = np.linalg.eigh(p["Sigma"])
-    # Below 16 eps lambda_max an eigenvalue is the rounding of a singular Sigma's zero (eigh is
-    # backward stable: its error is a few eps lambda_max). A coarser cut would turn a genuinely
+    largest = eigenvalues[..., 1]
+    smallest = accurate_determinant(p["Sigma"]) / np.where(largest > 0, largest, 1.0)
+    eigenvalues = np.stack([np.where(largest > 0, smallest, eigenvalues[..., 0]), largest], -1)
+    # Below 16 eps lambda_max an eigenvalue is the rounding of a singular Sigma's zero (Sigma's
+    # entries are rounded at eps lambda_max; the filter uses the same rule). A coarser cut would turn a genuinely
     # tiny eigenvalue, e.g. Sigma = diag(1e-12, 100), into a different, singular problem.
     cut = 16 * np.finfo(np.float64).eps * eigenvalues[..., -1:]
     eigenvalues = np.where(eigenvalues <= cut, 0.0, eigenvalues)
@@ -688,3 +717,14 @@ def test_exact_zero_width_bounds(bound, w):
     assert exact.status == "optimal" and exact.u == bound
     assert clarabel.status.startswith("optimal") and clarabel.u == bound
     assert abs(exact.d - max(float(clf_excess(p, bound)), 0.0)) <= 1e-12
+
+
+def test_exact_kkt_regression_near_kink():
+    """Found by the 10,000-example stress run: Sigma = [[4, 8], [8, 16 + 3.7e-9]] has its kink-like
+    minimum at u = -0.49999904; the solver's u agrees with a 60-digit root of J' to the last
+    digit, and the truth's sqrt(var) needs the exact determinant there."""
+    test_exact_kkt_property.hypothesis.inner_test(
+        data=[0.0, 1.0, 2.0, 4.0, 6.103515625e-05, 0.0, 0.0, -1.0, 0.0],
+        log_scale=0.0,
+        bounds=(0.0, 0.0, False, False),
+    )
