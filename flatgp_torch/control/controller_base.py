@@ -1,8 +1,9 @@
 r"""The interface every tracking controller implements, and the per-step values it works with.
 
 :class:`Controller` owns the outer loop, timing, saturation and loop safety described in
-:mod:`flatgp_torch.control.controllers`; :class:`AffineForm` is one posterior query as floats,
-:class:`Decision` what a controller decided at one step.
+:mod:`flatgp_torch.control.controllers`, and :class:`Decision`, what a controller decided at one
+step; the controllers read the posterior as a
+:class:`~flatgp_torch.control.affine_form.SingleInputForm`.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ from typing import Any, ClassVar, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flatgp_torch.control.affine_form import AffineForm, SingleInputForm
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.control.filter_base import filter_settings
 from flatgp_torch.control.settings import FILTER_METHODS, FilterMethod
 from flatgp_torch.systems.base import FlatSystem, check_input_bounds
 
 __all__ = [
-    "AffineForm",
     "Controller",
     "Decision",
     "Diagnostics",
@@ -48,29 +49,6 @@ class Posterior(Protocol):
     def affine_form(self, z: Any) -> tuple[Any, Any]: ...
 
 
-class AffineForm(NamedTuple):
-    r"""One query of the posterior: :math:`\mathrm{mean}(u) = c_0 + c_1 u`,
-    :math:`\mathrm{var}(u) = s_{00} + 2 s_{01} u + s_{11} u^2`.
-
-    The entries as Python floats (the per-step path: no numpy call on 2-element arrays).
-    """
-
-    c0: float
-    c1: float
-    s00: float
-    s01: float
-    s11: float
-
-    def objective_14(self, v_des: float) -> tuple[float, float]:
-        r"""Coefficients :math:`(a, b)` of objective (14), :math:`a u^2 + b u`,
-
-        .. math:: a = \gamma_2^2 + \gamma_5, \qquad b = 2 \gamma_1 \gamma_2 - 2 \gamma_2 v_{des}
-            + \gamma_4 .
-        """
-        c1 = self.c1
-        return c1 * c1 + self.s11, 2.0 * (self.c0 * c1 - c1 * v_des + self.s01)
-
-
 class Decision(NamedTuple):
     """What a controller decided at one step, before the loop-safety layer."""
 
@@ -81,23 +59,13 @@ class Decision(NamedTuple):
     extras: Diagnostics | None = None
 
 
-def query_affine_form(posterior: Posterior, z: np.ndarray) -> AffineForm | None:
-    """The affine form at ``z`` for one input, or ``None`` if it is not finite."""
-    c, sigma = posterior.affine_form(z)
-    c = np.asarray(c, dtype=np.float64)
-    sigma = np.asarray(sigma, dtype=np.float64)
-    if c.shape != (2,) or sigma.shape != (2, 2):
-        raise ValueError(
-            f"posterior.affine_form(z) must return c (2,) and Sigma (2, 2) for one input, got "
-            f"{c.shape} and {sigma.shape}"
-        )
-    (c0, c1), ((s00, s01), (s10, s11)) = c.tolist(), sigma.tolist()
-    if not all(map(math.isfinite, (c0, c1, s00, s01, s10, s11))):
-        return None
-    return AffineForm(c0, c1, s00, 0.5 * (s01 + s10), s11)
+def query_affine_form(posterior: Posterior, z: np.ndarray) -> SingleInputForm | None:
+    """The affine form at ``z`` for one input as floats, or ``None`` if it is not finite."""
+    form = AffineForm(*posterior.affine_form(z)).single_input()
+    return form if form.is_finite() else None
 
 
-def theorem_1(form: AffineForm, v_des: float) -> Decision:
+def theorem_1(form: SingleInputForm, v_des: float) -> Decision:
     r"""The unconstrained minimiser :math:`-b / 2a` of (14); NaN without input effect (:math:`a = 0`).
 
     The base class clips it to the bounds, which makes it the bound-constrained minimiser too: a

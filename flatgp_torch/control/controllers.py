@@ -277,10 +277,9 @@ class RobustLQR(Controller):
         if not math.isfinite(u_mean):
             return Decision(math.nan, "degenerate_gain")
         mu = alpha_hat + beta_hat * u_mean - v_des
-        prediction = FlatInputPrediction.from_floats(
-            form.c0, form.c1, form.s00, form.s01, form.s11,
-            u=u_mean, nominal_beta=beta_hat, v_target=v_des,
-        )  # fmt: skip
+        prediction = FlatInputPrediction.from_affine_form(
+            form, u=u_mean, nominal_beta=beta_hat, v_target=v_des
+        )
         direction = self._direction(w)
         bound = flat_input_error_bound(
             prediction, direction=direction, probability=self.probability, max_bound=self.max_bound

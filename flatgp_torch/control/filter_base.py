@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatgp_torch._array import SCALAR_MATH
+from flatgp_torch.control.affine_form import AffineForm, SingleInputForm
 from flatgp_torch.control.filter_coefficients import (
     FilterCoefficients,
     clf_excess,
@@ -31,7 +32,6 @@ __all__ = [
     "FilterSolution",
     "OneStepFilter",
     "all_finite",
-    "check_affine_form",
     "clipped_closed_form",
     "filter_settings",
     "slack",
@@ -70,24 +70,6 @@ class FilterSolution:
         if isinstance(self.status, str):
             return self.status.startswith("fallback")
         return np.array([s.startswith("fallback") for s in self.status], dtype=bool)
-
-
-def check_affine_form(
-    c: ArrayLike, sigma: ArrayLike, batched: bool
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``c`` and ``Sigma`` as float arrays of shapes ``(2,)``, ``(2, 2)`` (or ``(B, 2)``, ``(B, 2, 2)``)."""
-    c = np.asarray(c, dtype=np.float64)
-    sigma = np.asarray(sigma, dtype=np.float64)
-    if c.shape[-1:] != (2,):
-        raise ValueError(
-            f"the filter supports one input (m = 1): c must have shape (..., 2), got {c.shape}"
-        )
-    batch = c.shape[:1] if batched else ()
-    if c.shape != (*batch, 2) or sigma.shape != (*batch, 2, 2):
-        raise ValueError(
-            f"expected c {(*batch, 2)} and Sigma {(*batch, 2, 2)}, got {c.shape} and {sigma.shape}"
-        )
-    return c, sigma
 
 
 def clipped_closed_form(coef: FilterCoefficients, u_min: Any, u_max: Any, xp: Any) -> Any:
@@ -164,16 +146,14 @@ class OneStepFilter(abc.ABC):
         ``Sigma`` is symmetrised, :math:`\Sigma_{01} \leftarrow (\Sigma_{01} + \Sigma_{10}) / 2`.
         """
         start = time.perf_counter()
-        c, sigma = check_affine_form(c, Sigma, batched=False)
-        (c0, c1), ((s00, s01), (s10, s11)) = c.tolist(), sigma.tolist()  # Python floats: fast path
         return self.solve_form(
-            (c0, c1, s00, 0.5 * (s01 + s10), s11),
+            AffineForm(c, Sigma).single_input(),
             v_des=float(v_des), v_nom=float(v_nom), w=float(w), h=float(h), start=start,
         )  # fmt: skip
 
     def solve_form(
         self,
-        form: tuple[float, float, float, float, float],
+        form: SingleInputForm,
         *,
         v_des: float,
         v_nom: float,
@@ -181,11 +161,11 @@ class OneStepFilter(abc.ABC):
         h: float,
         start: float | None = None,
     ) -> FilterSolution:
-        r""":meth:`solve` for an affine form already checked and given as Python floats.
+        r""":meth:`solve` for the per-step value of a controller, the affine form as floats.
 
-        ``form`` is :math:`(c_0, c_1, \Sigma_{00}, \Sigma_{01}, \Sigma_{11})`, e.g. a
-        :class:`~flatgp_torch.control.affine_form.AffineForm`; every entry and argument must be a
-        ``float``. ``start`` is the ``perf_counter`` the reported time counts from (default: now).
+        ``form`` is a :class:`~flatgp_torch.control.affine_form.SingleInputForm` (or any 5-tuple
+        of ``float``); every argument must be a ``float``. ``start`` is the ``perf_counter`` the
+        reported time counts from (default: now).
         """
         start = time.perf_counter() if start is None else start
         c0, c1, s00, s01, s11 = form

@@ -86,8 +86,9 @@ from dataclasses import dataclass
 from statistics import NormalDist
 
 import numpy as np
-from numpy.typing import ArrayLike
 from scipy.optimize import brentq
+
+from flatgp_torch.control.affine_form import SingleInputForm
 
 __all__ = ["FlatInputPrediction", "RobustBound", "flat_input_error_bound"]
 
@@ -122,47 +123,21 @@ class FlatInputPrediction:
 
     @classmethod
     def from_affine_form(
-        cls, c: ArrayLike, sigma: ArrayLike, *, u: float, nominal_beta: float, v_target: float
+        cls, form: SingleInputForm, *, u: float, nominal_beta: float, v_target: float
     ) -> FlatInputPrediction:
-        r"""Build the expansion from an affine form ``(c, Sigma)`` at input ``u``.
+        r"""Build the expansion from the affine form at input ``u``.
 
         ``nominal_beta`` is :math:`\hat\beta(z)` of the nominal inverse that turns commanded flat
         inputs into plant inputs; ``v_target`` the flat input the command should produce.
         """
-        c = np.asarray(c, dtype=np.float64)
-        sigma = np.asarray(sigma, dtype=np.float64)
-        if c.shape != (2,) or sigma.shape != (2, 2):
-            raise ValueError(
-                f"the affine form must be c (2,) and Sigma (2, 2) (one input), got {c.shape} "
-                f"and {sigma.shape}"
-            )
-        return cls.from_floats(
-            float(c[0]), float(c[1]), float(sigma[0, 0]), float(sigma[0, 1]), float(sigma[1, 1]),
-            u=u, nominal_beta=nominal_beta, v_target=v_target,
-        )  # fmt: skip
-
-    @classmethod
-    def from_floats(
-        cls,
-        c0: float,
-        c1: float,
-        s00: float,
-        s01: float,
-        s11: float,
-        *,
-        u: float,
-        nominal_beta: float,
-        v_target: float,
-    ) -> FlatInputPrediction:
-        r""":meth:`from_affine_form` for an affine form given as Python floats (the per-step path)."""
         if not (math.isfinite(nominal_beta) and nominal_beta != 0.0):
             raise ValueError(f"nominal_beta must be finite and nonzero, got {nominal_beta!r}")
         return cls(
-            mean_error=c0 + c1 * u - v_target,
-            mean_slope=c1 / nominal_beta,
-            variance=s00 + 2.0 * s01 * u + s11 * u * u,
-            variance_slope=2.0 * (s01 + s11 * u) / nominal_beta,
-            slope_variance=s11 / nominal_beta**2,
+            mean_error=form.mean(u) - v_target,
+            mean_slope=form.c1 / nominal_beta,
+            variance=form.variance(u),
+            variance_slope=2.0 * (form.s01 + form.s11 * u) / nominal_beta,
+            slope_variance=form.s11 / nominal_beta**2,
         )
 
     def error_moments(self, offset: float) -> tuple[float, float]:

@@ -65,13 +65,13 @@ import time
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flatgp_torch.control.affine_form import check_single_input
 from flatgp_torch.control.clarabel import SocpFilter
 from flatgp_torch.control.exact_filter import CODE_OPTIMAL, EXACT_STATUS, ExactFilter, minimise
 from flatgp_torch.control.filter_base import (
     FALLBACK_NONFINITE_INPUT,
     FilterSolution,
     all_finite,
-    check_affine_form,
     clipped_closed_form,
     filter_settings,
 )
@@ -155,7 +155,7 @@ def solve_filter_batch(
     """
     start = time.perf_counter()
     settings = filter_settings(beta_half=beta_half, rho=rho)
-    c, sigma = check_affine_form(c, Sigma, batched=True)
+    c, sigma = check_single_input(c, Sigma, batched=True)
     shape = (c.shape[0],)
     try:
         v_des, v_nom, w, h, u_min, u_max = (

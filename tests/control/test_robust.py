@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from flatgp_torch.control.affine_form import AffineForm
 from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
 
 PROBABILITY = math.sqrt(1.0 - 0.05)
@@ -45,7 +46,7 @@ def test_bound_has_the_stated_coverage_under_posterior_samples(direction: float)
         c, sigma, v_des, beta_hat = _random_instance(rng)
         u_mean = (v_des - c[0]) / c[1]
         prediction = FlatInputPrediction.from_affine_form(
-            c, sigma, u=u_mean, nominal_beta=beta_hat, v_target=v_des
+            AffineForm(c, sigma).single_input(), u=u_mean, nominal_beta=beta_hat, v_target=v_des
         )
         bound = flat_input_error_bound(
             prediction, direction=direction, probability=PROBABILITY, max_bound=1e3
@@ -68,7 +69,10 @@ def test_bound_has_the_stated_coverage_under_posterior_samples(direction: float)
 
 def test_exact_posterior_needs_no_robustness() -> None:
     prediction = FlatInputPrediction.from_affine_form(
-        [0.3, 1.7], np.zeros((2, 2)), u=0.4, nominal_beta=1.2, v_target=0.3 + 1.7 * 0.4
+        AffineForm([0.3, 1.7], np.zeros((2, 2))).single_input(),
+        u=0.4,
+        nominal_beta=1.2,
+        v_target=0.3 + 1.7 * 0.4,
     )
     bound = flat_input_error_bound(prediction, direction=1.0, probability=0.99, max_bound=10.0)
     assert bound.value == 0.0
@@ -79,7 +83,7 @@ def test_without_robust_shift_the_bound_is_the_gaussian_quantile() -> None:
     sigma = np.array([[0.5, 0.1], [0.1, 0.2]])
     u = 0.7
     prediction = FlatInputPrediction.from_affine_form(
-        [1.0, 2.0], sigma, u=u, nominal_beta=1.0, v_target=1.0 + 2.0 * u
+        AffineForm([1.0, 2.0], sigma).single_input(), u=u, nominal_beta=1.0, v_target=1.0 + 2.0 * u
     )
     bound = flat_input_error_bound(prediction, direction=0.0, probability=0.95, max_bound=10.0)
     std = math.sqrt(sigma[0, 0] + 2 * sigma[0, 1] * u + sigma[1, 1] * u**2)
@@ -91,7 +95,7 @@ def test_expansion_matches_finite_differences_of_the_posterior() -> None:
     sigma = np.array([[0.3, -0.05], [-0.05, 0.12]])
     u, beta_hat, target = -0.6, 0.8, 0.1
     prediction = FlatInputPrediction.from_affine_form(
-        c, sigma, u=u, nominal_beta=beta_hat, v_target=target
+        AffineForm(c, sigma).single_input(), u=u, nominal_beta=beta_hat, v_target=target
     )
 
     def moments(offset: float) -> tuple[float, float]:
@@ -116,7 +120,10 @@ def test_unreachable_probability_is_capped_and_flagged() -> None:
     # the posterior mean gain is three times the nominal one: the robust term itself
     # adds an error twice its size, so no finite bound covers the error
     prediction = FlatInputPrediction.from_affine_form(
-        [0.0, 3.0], np.diag([0.1, 0.01]), u=0.0, nominal_beta=1.0, v_target=0.0
+        AffineForm([0.0, 3.0], np.diag([0.1, 0.01])).single_input(),
+        u=0.0,
+        nominal_beta=1.0,
+        v_target=0.0,
     )
     bound = flat_input_error_bound(prediction, direction=1.0, probability=0.95, max_bound=50.0)
     assert bound.value == 50.0
@@ -142,9 +149,12 @@ def test_invalid_arguments_are_named(keyword: str, value: float, match: str) -> 
 def test_affine_form_shape_and_nominal_gain_are_checked() -> None:
     with pytest.raises(ValueError, match="affine form"):
         FlatInputPrediction.from_affine_form(
-            [0.0, 1.0, 2.0], np.eye(3), u=0.0, nominal_beta=1.0, v_target=0.0
+            AffineForm([0.0, 1.0, 2.0], np.eye(3)).single_input(),
+            u=0.0,
+            nominal_beta=1.0,
+            v_target=0.0,
         )
     with pytest.raises(ValueError, match="nominal_beta"):
         FlatInputPrediction.from_affine_form(
-            [0.0, 1.0], np.eye(2), u=0.0, nominal_beta=0.0, v_target=0.0
+            AffineForm([0.0, 1.0], np.eye(2)).single_input(), u=0.0, nominal_beta=0.0, v_target=0.0
         )
