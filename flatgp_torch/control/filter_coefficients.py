@@ -27,6 +27,7 @@ from flatgp_torch._psd import project_psd_2x2
 __all__ = [
     "FilterCoefficients",
     "clf_excess",
+    "determinant_2x2",
     "filter_coefficients",
     "filter_objective",
     "residuals",
@@ -34,6 +35,8 @@ __all__ = [
 ]
 
 _SINGULAR_TOL = 16.0 * float(np.finfo(np.float64).eps)
+_CANCELLATION = 2.0**-10
+_VELTKAMP = 2.0**27 + 1.0
 
 
 class FilterCoefficients(NamedTuple):
@@ -57,6 +60,35 @@ class FilterCoefficients(NamedTuple):
     rho: Any
 
 
+def _two_product(a: Any, b: Any) -> tuple[Any, Any]:
+    r"""``(p, e)`` with :math:`p + e = a b` exactly, :math:`p = fl(a b)` (Dekker; Veltkamp splitting)."""
+    product = a * b
+    a_scaled, b_scaled = _VELTKAMP * a, _VELTKAMP * b
+    a_high = a_scaled - (a_scaled - a)
+    b_high = b_scaled - (b_scaled - b)
+    a_low, b_low = a - a_high, b - b_high
+    return product, ((a_high * b_high - product) + a_high * b_low + a_low * b_high) + a_low * b_low
+
+
+def determinant_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> Any:
+    r""":math:`\delta = \Sigma_{00}\Sigma_{11} - \Sigma_{01}^2` to a relative :math:`2^{12} \epsilon`, however much it cancels.
+
+    The plain difference has an error of a few :math:`\epsilon\, \Sigma_{00}\Sigma_{11}`. Where
+    that is more than :math:`2^{10}` ulps of :math:`\delta` (:math:`\delta \le 2^{-10}
+    \Sigma_{00}\Sigma_{11}`), both products are split into exact sums of two floats
+    (:func:`_two_product`); the difference of the leading parts is then exact (Sterbenz) and
+    :math:`\delta` correct to a few ulps.
+    """
+    det = s00 * s11 - s01 * s01
+    cancels = det <= _CANCELLATION * s00 * s11
+    if not xp.any(cancels):
+        return det
+    p1, e1 = _two_product(s00, s11)
+    p2, e2 = _two_product(s01, s01)
+    exact = (p1 - p2) + (e1 - e2)
+    return xp.where(cancels & xp.isfinite(exact), exact, det)
+
+
 def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> tuple[Any, Any, Any, Any]:
     r"""A factor :math:`R` with :math:`R^\top R = \Sigma` of a PSD :math:`2 \times 2` matrix, in closed form.
 
@@ -75,7 +107,9 @@ def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> tuple[Any, Any, An
         0 & \sqrt{\delta / \Sigma_{00}} \end{bmatrix}.
 
     :math:`\sigma(u) = \lVert R [1, u]^\top \rVert` is then a sum of squares, free of the
-    cancellation of :math:`\Sigma_{00} + 2 \Sigma_{01} u + \Sigma_{11} u^2` near a kink.
+    cancellation of :math:`\Sigma_{00} + 2 \Sigma_{01} u + \Sigma_{11} u^2` near a kink, and
+    :math:`\delta` is computed to a few ulps of itself (:func:`determinant_2x2`): near a kink
+    :math:`\sigma` is dominated by the :math:`\sqrt{\delta}` row of :math:`R`.
     Returns ``(r00, r01, r10, r11)``.
     """
     pivot_on_u = s11 >= s00
@@ -85,7 +119,7 @@ def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> tuple[Any, Any, An
     root = xp.sqrt(xp.maximum(pivot, 0.0))
     off_diagonal = xp.where(nonzero, s01 / xp.sqrt(safe_pivot), 0.0)
     lam_max = 0.5 * (s00 + s11) + xp.sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
-    det = s00 * s11 - s01 * s01
+    det = determinant_2x2(s00, s01, s11, xp)
     det = xp.where(det <= _SINGULAR_TOL * lam_max * lam_max, 0.0, det)
     rest = xp.sqrt(det / safe_pivot)
     return (

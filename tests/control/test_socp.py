@@ -16,18 +16,22 @@ import math
 import subprocess
 import sys
 import warnings
+from fractions import Fraction
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch.control import socp as socp_module
+from flatgp_torch.control.filter_coefficients import determinant_2x2
 from flatgp_torch.control.socp import ExactFilter, SocpFilter, solve_filter, solve_filter_batch
 from tests.helpers.budget import examples
 
 BETA_HALF = 2.0
 RHO = 625.0
+EPS = float(np.finfo(np.float64).eps)
 FAMILIES = ("inactive", "active", "infeasible", "gamma5_small", "w_zero", "singular")
 FIELDS = ("v_des", "v_nom", "w", "h", "u_min", "u_max")
 
@@ -728,3 +732,30 @@ def test_exact_kkt_regression_near_kink():
         log_scale=0.0,
         bounds=(0.0, 0.0, False, False),
     )
+
+
+def test_exact_kkt_regression_cancelling_determinant():
+    """Found by the 10,000-example stress run: det Sigma = 6.5e-9 from 15.8 - 15.8; with the
+    determinant rounded at eps * 15.8 the solver's u was ~600 ulps from the root of J'."""
+    test_exact_kkt_property.hypothesis.inner_test(
+        data=[0.0, 1.0, 1.325512975379615, 3.0, 6.103515625e-05, 0.0, 0.0, -1.0, 0.0],
+        log_scale=0.0,
+        bounds=(0.0, 0.0, False, False),
+    )
+
+
+@settings(max_examples=examples(300), deadline=None)
+@given(
+    entries=st.tuples(st.floats(1e-6, 1e6), st.floats(-1.0, 1.0), st.floats(1e-6, 1e6)),
+    tilt=st.floats(0.0, 1e-3),
+)
+def test_determinant_is_exact_to_a_few_ulps(entries, tilt):
+    """Against rational arithmetic, on matrices close to singular (where s00 s11 - s01^2 cancels)."""
+    s00, correlation, s11 = entries
+    s01 = math.copysign(math.sqrt(s00 * s11) * (1.0 - tilt), correlation)
+    exact = Fraction(s00) * Fraction(s11) - Fraction(s01) ** 2
+    cancelling = exact <= Fraction(s00) * Fraction(s11) / 2**11  # inside the exact branch
+    bound = 4 * math.ulp(float(exact)) if cancelling else 4 * EPS * s00 * s11
+    for xp, cast in ((SCALAR_MATH, float), (np, np.float64)):
+        det = determinant_2x2(cast(s00), cast(s01), cast(s11), xp)
+        assert abs(Fraction(float(det)) - exact) <= Fraction(bound)
