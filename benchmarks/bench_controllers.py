@@ -187,7 +187,7 @@ def benchmark_size(
     for t, z in zip(times, states, strict=True):
         c, sigma = posterior.affine_form(z)
         z_ref, v_ref = REFERENCE.flat(t, 3)
-        v_nom, w, h = clf.step_terms(z - z_ref, v_ref)
+        _, v_nom, w, h = clf.terms(z - z_ref, v_ref)
         for kind, v_des in (("closed loop", v_nom), ("CLF pushed", v_nom + PUSH * np.sign(w))):
             problems[kind].append((c, sigma, {"v_des": v_des, "v_nom": v_nom, "w": w, "h": h}))
     calls = {label: _decision_time(ctrl, times, states) for label, ctrl in controllers.items()}

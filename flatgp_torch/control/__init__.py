@@ -11,8 +11,9 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from flatgp_torch.control.affine_form import AffineForm, SingleInputForm
     from flatgp_torch.control.clarabel import SocpFilter
-    from flatgp_torch.control.clf import ClfDesign, integrator_chain, lqr_clf
+    from flatgp_torch.control.clf import ClfDesign, ClfTerms, integrator_chain, lqr_clf
     from flatgp_torch.control.controllers import (
         CONTROLLERS,
         ClosedForm,
@@ -29,7 +30,10 @@ if TYPE_CHECKING:
     from flatgp_torch.control.socp import solve_filter, solve_filter_batch
 
 _EXPORTS: dict[str, str] = {
+    "AffineForm": "flatgp_torch.control.affine_form",
+    "SingleInputForm": "flatgp_torch.control.affine_form",
     "ClfDesign": "flatgp_torch.control.clf",
+    "ClfTerms": "flatgp_torch.control.clf",
     "integrator_chain": "flatgp_torch.control.clf",
     "lqr_clf": "flatgp_torch.control.clf",
     "FilterSolution": "flatgp_torch.control.filter_base",
@@ -52,7 +56,9 @@ _EXPORTS: dict[str, str] = {
 __all__ = [
     "CONTROLLERS",
     "FILTER_METHODS",
+    "AffineForm",
     "ClfDesign",
+    "ClfTerms",
     "ClosedForm",
     "ConstrainedQP",
     "Controller",
@@ -61,6 +67,7 @@ __all__ = [
     "FilterSolution",
     "NominalLQR",
     "RobustLQR",
+    "SingleInputForm",
     "SocpController",
     "SocpFilter",
     "integrator_chain",

@@ -47,15 +47,29 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["ClfDesign", "integrator_chain", "lqr_clf"]
+__all__ = ["ClfDesign", "ClfTerms", "integrator_chain", "lqr_clf"]
 
 FloatArray = NDArray[np.float64]
+
+
+class ClfTerms(NamedTuple):
+    r"""What the CLF says about one tracking error :math:`e = z - z_{ref}`, the per-step value.
+
+    ``v_nom`` :math:`= v_{ref} - K e` (the outer loop's desired flat input, paper eq. (6)),
+    ``w`` :math:`= e^\top P B` and ``h`` :math:`= e^\top (S - c_3 P) e` of the filter
+    condition (16); all Python floats.
+    """
+
+    e: FloatArray
+    v_nom: float
+    w: float
+    h: float
 
 
 def integrator_chain(n: int) -> tuple[FloatArray, FloatArray]:
@@ -141,14 +155,14 @@ class ClfDesign:
         e = self._errors(e)
         return np.einsum("...i,ij,...j->...", e, self.H, e)
 
-    def step_terms(self, e: FloatArray, v_ref: float) -> tuple[float, float, float]:
-        r"""``(v_nom, w, h)`` of one error as Python floats: the per-step path of the controllers.
+    def terms(self, e: FloatArray, v_ref: float) -> ClfTerms:
+        r"""The per-step :class:`ClfTerms` of one error, as Python floats: the controllers' path.
 
         Equal to :meth:`v_nominal`, :meth:`w` and :meth:`h` of a single error, with two BLAS
         products and no validation: ``e`` must be a float64 array of shape ``(n,)``.
         """
         k_e, w = (self._step_gains @ e).tolist()
-        return float(v_ref) - k_e, w, float(self.H.dot(e).dot(e))
+        return ClfTerms(e, float(v_ref) - k_e, w, float(self.H.dot(e).dot(e)))
 
     def v_nominal(self, e: ArrayLike, v_ref: ArrayLike) -> FloatArray:
         r"""Nominal flat input :math:`v_{nom} = v_{ref} - K e` (paper eq. (6))."""

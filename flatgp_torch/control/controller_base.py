@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from flatgp_torch.control.affine_form import AffineForm, SingleInputForm
-from flatgp_torch.control.clf import ClfDesign
+from flatgp_torch.control.clf import ClfDesign, ClfTerms
 from flatgp_torch.control.filter_base import filter_settings
 from flatgp_torch.control.settings import FILTER_METHODS, FilterMethod
 from flatgp_torch.systems.base import FlatSystem, check_input_bounds
@@ -144,11 +144,10 @@ class Controller(abc.ABC):
         self._held_input = 0.0
 
     @abc.abstractmethod
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        r"""The input for flat state ``z`` and desired flat input ``v_des``.
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        r"""The input for flat state ``z`` given the CLF's :class:`~flatgp_torch.control.clf.ClfTerms`.
 
-        ``w`` :math:`= e^\top P B` and ``h`` :math:`= e^\top (S - c_3 P) e` are the CLF terms
-        of the tracking error :math:`e` (:meth:`ClfDesign.step_terms`), all finite.
+        The desired flat input is ``terms.v_nom`` (:math:`v_{des} = v_{nom}`); all terms are finite.
         """
 
     def compute(
@@ -165,12 +164,11 @@ class Controller(abc.ABC):
             )
         start = perf_counter()
         e = z - z_ref
+        terms = None
         if all(map(math.isfinite, e.tolist())):  # ~3x cheaper than np.isfinite(e).all() for one e
-            v_des, w, h = self.clf.step_terms(e, v_ref)
-        else:
-            v_des = w = h = math.nan
-        if math.isfinite(v_des):
-            decision = self.decide(z, v_des, w, h)
+            terms = self.clf.terms(e, v_ref)
+        if terms is not None and math.isfinite(terms.v_nom):
+            decision = self.decide(z, terms)
         else:
             decision = Decision(math.nan, "nonfinite_state")
         u, status, fallback = decision.u, decision.status, decision.fallback
@@ -185,7 +183,7 @@ class Controller(abc.ABC):
             "status": status,
             "slack": decision.slack,
             "fallback": fallback,
-            "v_des": v_des,
+            "v_des": math.nan if terms is None else terms.v_nom,
             "saturated": u - self.u_min <= self._lower_reach or self.u_max - u <= self._upper_reach,
         }
         if decision.extras:

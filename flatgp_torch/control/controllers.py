@@ -47,7 +47,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from flatgp_torch.control.clf import ClfDesign
+from flatgp_torch.control.clf import ClfDesign, ClfTerms
 from flatgp_torch.control.controller_base import (
     Controller,
     Decision,
@@ -92,8 +92,8 @@ class NominalLQR(Controller):
         super().__init__(clf, input_bounds)
         self.nominal = check_nominal(nominal)
 
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        return Decision(float(self.nominal.inverse(z, v_des)), "ok")
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        return Decision(float(self.nominal.inverse(z, terms.v_nom)), "ok")
 
 
 class ClosedForm(Controller):
@@ -116,11 +116,11 @@ class ClosedForm(Controller):
         super().__init__(clf, input_bounds)
         self.posterior = check_posterior(posterior)
 
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
-        return theorem_1(form, v_des)
+        return theorem_1(form, terms.v_nom)
 
 
 class ConstrainedQP(Controller):
@@ -151,15 +151,15 @@ class ConstrainedQP(Controller):
 
             self._qp = BoundedQuadratic(self.u_min, self.u_max)
 
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
-        exact = theorem_1(form, v_des)
+        exact = theorem_1(form, terms.v_nom)
         if self.method == "exact" or not math.isfinite(exact.u):
             return exact
         clipped = min(max(exact.u, self.u_min), self.u_max)
-        u, status = self._qp.solve(*form.objective_14(v_des))
+        u, status = self._qp.solve(*form.objective_14(terms.v_nom))
         if u is None:
             return Decision(clipped, f"fallback:{status}", fallback=True)
         return Decision(u, status)
@@ -207,11 +207,12 @@ class SocpController(Controller):
         self.settings = settings
         self.beta_half, self.rho = settings.beta_half, settings.rho
 
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
-        solution = self._filter.solve_form(form, v_des=v_des, v_nom=v_des, w=w, h=h)
+        v_nom = terms.v_nom
+        solution = self._filter.solve_form(form, v_des=v_nom, v_nom=v_nom, w=terms.w, h=terms.h)
         return Decision(solution.u, solution.status, solution.d, solution.fallback)
 
 
@@ -265,7 +266,8 @@ class RobustLQR(Controller):
             return min(max(w / self.boundary_layer, -1.0), 1.0)
         return float(np.sign(w))
 
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        v_des = terms.v_nom
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
@@ -280,7 +282,7 @@ class RobustLQR(Controller):
         prediction = FlatInputPrediction.from_affine_form(
             form, u=u_mean, nominal_beta=beta_hat, v_target=v_des
         )
-        direction = self._direction(w)
+        direction = self._direction(terms.w)
         bound = flat_input_error_bound(
             prediction, direction=direction, probability=self.probability, max_bound=self.max_bound
         )

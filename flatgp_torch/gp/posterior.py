@@ -46,6 +46,7 @@ from scipy.linalg.lapack import dtrtri
 
 from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch._psd import project_psd, project_psd_2x2
+from flatgp_torch.control.affine_form import AffineForm
 from flatgp_torch.gp.np_kernels import (
     StationaryKernel,
     profile_of_squared_distance,
@@ -178,8 +179,8 @@ class AffinePosterior:
         """The file's JSON metadata (schema, kernel spec, mean spec, user metadata, ...)."""
         return self._metadata
 
-    def affine_form(self, z: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        r"""Coefficients ``(c, Sigma)`` of the latent mean and variance at ``z``.
+    def affine_form(self, z: ArrayLike) -> AffineForm:
+        r"""The :class:`~flatgp_torch.control.affine_form.AffineForm` ``(c, Sigma)`` at ``z``.
 
         :math:`\mu(z, u) = c_0 + c_{1:}^\top u` and :math:`\sigma^2(z, u) = [1, u] \Sigma [1, u]^\top`.
 
@@ -188,18 +189,15 @@ class AffinePosterior:
         """
         queries = self._as_queries(z)
         if queries.ndim == 1:
-            return self._affine_form_one(queries, queries.tolist())
+            return AffineForm(*self._affine_form_one(queries, queries.tolist()))
         bytes_per_row = 8 * (self._m + 1) * self.num_train
         rows = max(_BATCH_CHUNK_MIN_ROWS, _BATCH_CHUNK_BYTES // bytes_per_row)
         parts = [
             self._affine_form_rows(queries[start : start + rows])
             for start in range(0, queries.shape[0], rows)
         ]
-        if len(parts) == 1:
-            return parts[0]
-        return np.concatenate([part[0] for part in parts]), np.concatenate(
-            [part[1] for part in parts]
-        )
+        c, sigma = zip(*parts, strict=True)
+        return AffineForm(np.concatenate(c), np.concatenate(sigma))
 
     def gammas(self, z: ArrayLike) -> FloatArray:
         r"""The paper's :math:`(\gamma_1, \dots, \gamma_5) = (c_0, c_1, \Sigma_{00}, 2\Sigma_{01}, \Sigma_{11})`.
@@ -285,12 +283,9 @@ class AffinePosterior:
     def _affine_form_one(
         self, query: FloatArray, components: list[float]
     ) -> tuple[FloatArray, FloatArray]:
-        r"""``(c (m+1,), Sigma (m+1, m+1))`` at one ``query (n,)`` (``components``: its floats).
-
-        The per-step path: the algebra of :meth:`_affine_form_rows` without the batch axis, the
-        small results as Python floats (numpy's per-call overhead dominates arrays of 2-4
-        numbers). The Gram matrix :math:`W^\top W` is one SYRK (``w @ w.T``), exactly symmetric.
-        """
+        r"""``(c (m+1,), Sigma (m+1, m+1))`` at one ``query (n,)`` (``components``: its floats): the
+        per-step path, :meth:`_affine_form_rows` without the batch axis, the small results as Python
+        floats. The Gram matrix :math:`W^\top W` is one SYRK (``w @ w.T``), exactly symmetric."""
         rows = self._kernel_vectors(query[None])[:, 0]  # (m + 1, N)
         w = self._whiten(rows)
         c = (rows @ self._weights).tolist()

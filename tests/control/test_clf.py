@@ -154,12 +154,14 @@ def test_bad_error_shape_raises():
         design.w(np.zeros(2))
 
 
-def test_step_terms_are_the_clf_quantities_of_one_error(design, rng):
+def test_terms_are_the_clf_quantities_of_one_error(design, rng):
     """The per-step (v_nom, w, h) against the definitions written out from K, P, B, S and c3."""
     for _ in range(20):
         e = rng.normal(size=design.n)
         v_ref = float(rng.normal())
-        v_nom, w, h = design.step_terms(e, v_ref)
+        terms = design.terms(e, v_ref)
+        assert terms.e is e
+        v_nom, w, h = terms.v_nom, terms.w, terms.h
         assert all(type(value) is float for value in (v_nom, w, h))
         scale = 1.0 + float(np.abs(e) @ np.abs(design.P) @ np.abs(e))
         assert v_nom == pytest.approx(v_ref - float(design.K[0] @ e), rel=1e-13, abs=1e-13)
