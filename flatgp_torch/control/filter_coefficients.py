@@ -71,7 +71,7 @@ def _two_product(a: Any, b: Any) -> tuple[Any, Any]:
 
 
 def determinant_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> Any:
-    r""":math:`\delta = \Sigma_{00}\Sigma_{11} - \Sigma_{01}^2` to a relative :math:`2^{12} \epsilon`, however much it cancels.
+    r""":math:`\delta = \Sigma_{00}\Sigma_{11} - \Sigma_{01}^2`, accurate however much it cancels.
 
     The plain difference has an error of a few :math:`\epsilon\, \Sigma_{00}\Sigma_{11}`. Where
     that is more than :math:`2^{10}` ulps of :math:`\delta` (:math:`\delta \le 2^{-10}

@@ -17,11 +17,14 @@ breaks as :math:`\gamma_5 \to 0`.
 
 Two solvers return the same :class:`FilterSolution`:
 
-* ``method="clarabel"``: :class:`~flatgp_torch.control.clarabel.SocpFilter`, a cvxpy problem built once with parameters (DPP)
-  and solved by Clarabel;
-* ``method="exact"``: :class:`~flatgp_torch.control.exact_filter.ExactFilter`, the slack eliminated and the convex 1-D problem
-  minimised directly (:mod:`~flatgp_torch.control.exact_filter`), also batched by
+* ``method="clarabel"``: :class:`~flatgp_torch.control.clarabel.SocpFilter`, a cvxpy problem
+  built once with parameters (DPP) and solved by Clarabel;
+* ``method="exact"``: :class:`~flatgp_torch.control.exact_filter.ExactFilter`, the slack
+  eliminated and the convex 1-D problem minimised directly, also batched by
   :func:`solve_filter_batch`.
+
+Every default (``beta_half``, ``rho``, bounds, ``method``) is that of
+:class:`~flatgp_torch.control.settings.FilterSettings`.
 
 Statuses (``FilterSolution.status``):
 
