@@ -43,7 +43,7 @@ class FilterSettings:
             (0: the certainty-equivalent filter). Paper: 2.
         rho: slack weight :math:`\rho > 0` of the CLF constraint. Paper: 625.
         input_bounds: ``(u_min, u_max)`` with ``u_min <= u_max`` (either may be infinite), or
-            ``None`` for no bounds.
+            ``None`` for no bounds (``(-inf, inf)`` is stored as ``None``).
         method: ``"exact"`` or ``"clarabel"`` (:data:`FILTER_METHODS`).
     """
 
@@ -65,7 +65,8 @@ class FilterSettings:
                 raise ValueError(
                     f"u_min must be <= u_max and not NaN, got input_bounds={self.input_bounds!r}"
                 )
-            object.__setattr__(self, "input_bounds", (u_min, u_max))
+            unbounded = u_min == -math.inf and u_max == math.inf  # one representation of "none"
+            object.__setattr__(self, "input_bounds", None if unbounded else (u_min, u_max))
         object.__setattr__(self, "beta_half", float(self.beta_half))
         object.__setattr__(self, "rho", float(self.rho))
 
