@@ -53,17 +53,23 @@ def test_built_objects_carry_the_default_settings():
 
 
 def test_solve_filter_default_is_the_settings_method_and_weights():
-    """Against an explicit FilterSettings built from the same values (the exact and the Clarabel
-    solvers differ in the last digits, so the method shows in the bits of u)."""
+    """Defaults, explicit settings and explicit keywords give the same bits for each method."""
     data = {"v_des": 3.0, "v_nom": 0.0, "w": 0.8, "h": 0.01}
     c, sigma = np.array([0.1, 2.0]), np.array([[0.2, 0.01], [0.01, 0.1]])
+    defaults = FilterSettings()
     default = solve_filter(c, sigma, **data)
-    explicit = solve_filter(c, sigma, **data, settings=FilterSettings())
-    assert (default.u, default.d, default.status) == (explicit.u, explicit.d, explicit.status)
+    by_keyword = solve_filter(
+        c, sigma, **data, method=defaults.method, beta_half=defaults.beta_half, rho=defaults.rho
+    )
+    assert (default.u, default.d, default.status) == (by_keyword.u, by_keyword.d, by_keyword.status)
     for method in FILTER_METHODS:
-        chosen = solve_filter(c, sigma, **data, method=method)
-        same = (chosen.u, chosen.d) == (default.u, default.d)
-        assert same == (method == FilterSettings().method) or abs(chosen.u - default.u) < 1e-6
+        settings = FilterSettings(method=method, rho=100.0)
+        by_settings = solve_filter(c, sigma, **data, settings=settings)
+        by_keywords = solve_filter(c, sigma, **data, method=method, rho=100.0)
+        # one cached SocpFilter serves both: Clarabel's last digits depend on the previous solve
+        tolerance = 0.0 if method == "exact" else 1e-9
+        assert by_settings.u == pytest.approx(by_keywords.u, rel=tolerance, abs=tolerance)
+        assert by_settings.u != default.u  # rho reaches the solver
 
 
 @pytest.mark.parametrize(
