@@ -118,9 +118,11 @@ def sqrt_factor_2x2(s00: Any, s01: Any, s11: Any, xp: Any) -> tuple[Any, Any, An
     safe_pivot = xp.where(nonzero, pivot, 1.0)
     root = xp.sqrt(xp.maximum(pivot, 0.0))
     off_diagonal = xp.where(nonzero, s01 / xp.sqrt(safe_pivot), 0.0)
-    lam_max = 0.5 * (s00 + s11) + xp.sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
     det = determinant_2x2(s00, s01, s11, xp)
-    det = xp.where(det <= _SINGULAR_TOL * lam_max * lam_max, 0.0, det)
+    trace = s00 + s11
+    if xp.any(det <= _SINGULAR_TOL * trace * trace):  # lambda_max <= trace: else not singular
+        lam_max = 0.5 * trace + xp.sqrt(0.25 * (s00 - s11) * (s00 - s11) + s01 * s01)
+        det = xp.where(det <= _SINGULAR_TOL * lam_max * lam_max, 0.0, det)
     rest = xp.sqrt(det / safe_pivot)
     return (
         xp.where(pivot_on_u, off_diagonal, root),
