@@ -49,7 +49,8 @@ class SocpFilter(OneStepFilter):
     with :math:`a = c_1^2 + \Sigma_{11}` (``nonneg``), :math:`b = 2 c_1 (c_0 - v_{des}) +
     2 \Sigma_{01}`, :math:`k = 2 w c_1`, :math:`g_0 = 2 w (c_0 - v_{nom}) - h` and
     :math:`L = 2 |w| \beta^{1/2} R`, :math:`R^\top R = \Sigma` the pivoted closed-form Cholesky
-    factor of :func:`~flatgp_torch.control.exact_filter.sqrt_factor_2x2` (the objective drops the constant
+    factor of :func:`~flatgp_torch.control.filter_coefficients.sqrt_factor_2x2` (the objective drops
+    the constant
     :math:`(c_0 - v_{des})^2 + \Sigma_{00}`). ``rho``, ``beta_half`` and the bounds are fixed per
     instance; an infinite bound is simply left out of the problem (no big-M stand-in).
     With :math:`w = 0` the CLF condition does not involve :math:`u`; the solution is then the
