@@ -39,6 +39,8 @@ def check_single_input(
     ``(B, 2)`` and ``(B, 2, 2)``); raises ValueError naming both shapes otherwise."""
     c = np.asarray(c, dtype=np.float64)
     sigma = np.asarray(Sigma, dtype=np.float64)
+    if not batched and c.shape == (2,) and sigma.shape == (2, 2):  # the per-step case, first
+        return c, sigma
     if c.shape[-1:] != (2,):
         raise ValueError(
             f"the affine form supports one input (m = 1): c must have shape (..., 2), got {c.shape}"
@@ -101,4 +103,4 @@ class AffineForm(NamedTuple):
         """
         c, sigma = check_single_input(self.c, self.Sigma)
         (c0, c1), ((s00, s01), (s10, s11)) = c.tolist(), sigma.tolist()
-        return SingleInputForm(c0, c1, s00, 0.5 * (s01 + s10), s11)
+        return SingleInputForm._make((c0, c1, s00, 0.5 * (s01 + s10), s11))  # _make: C-level

@@ -162,7 +162,7 @@ class ClfDesign:
         products and no validation: ``e`` must be a float64 array of shape ``(n,)``.
         """
         k_e, w = (self._step_gains @ e).tolist()
-        return ClfTerms(e, float(v_ref) - k_e, w, float(self.H.dot(e).dot(e)))
+        return ClfTerms._make((e, float(v_ref) - k_e, w, float(self.H.dot(e).dot(e))))
 
     def v_nominal(self, e: ArrayLike, v_ref: ArrayLike) -> FloatArray:
         r"""Nominal flat input :math:`v_{nom} = v_{ref} - K e` (paper eq. (6))."""

@@ -61,7 +61,10 @@ class Decision(NamedTuple):
 
 def query_affine_form(posterior: Posterior, z: np.ndarray) -> SingleInputForm | None:
     """The affine form at ``z`` for one input as floats, or ``None`` if it is not finite."""
-    form = AffineForm(*posterior.affine_form(z)).single_input()
+    form = posterior.affine_form(z)
+    if not isinstance(form, AffineForm):  # a user's posterior may return a plain (c, Sigma)
+        form = AffineForm._make(form)
+    form = form.single_input()
     return form if form.is_finite() else None
 
 

@@ -146,10 +146,8 @@ class OneStepFilter(abc.ABC):
         ``Sigma`` is symmetrised, :math:`\Sigma_{01} \leftarrow (\Sigma_{01} + \Sigma_{10}) / 2`.
         """
         start = time.perf_counter()
-        return self.solve_form(
-            AffineForm(c, Sigma).single_input(),
-            v_des=float(v_des), v_nom=float(v_nom), w=float(w), h=float(h), start=start,
-        )  # fmt: skip
+        form = AffineForm(c, Sigma).single_input()
+        return self._solve(start, form, float(v_des), float(v_nom), float(w), float(h))
 
     def solve_form(
         self,
@@ -159,15 +157,18 @@ class OneStepFilter(abc.ABC):
         v_nom: float,
         w: float,
         h: float,
-        start: float | None = None,
     ) -> FilterSolution:
         r""":meth:`solve` for the per-step value of a controller, the affine form as floats.
 
         ``form`` is a :class:`~flatgp_torch.control.affine_form.SingleInputForm` (or any 5-tuple
-        of ``float``); every argument must be a ``float``. ``start`` is the ``perf_counter`` the
-        reported time counts from (default: now).
+        of ``float``); every argument must be a ``float``.
         """
-        start = time.perf_counter() if start is None else start
+        return self._solve(time.perf_counter(), form, v_des, v_nom, w, h)
+
+    def _solve(
+        self, start: float, form: SingleInputForm, v_des: float, v_nom: float, w: float, h: float
+    ) -> FilterSolution:
+        """The one implementation behind :meth:`solve` and :meth:`solve_form`."""
         c0, c1, s00, s01, s11 = form
         coef = filter_coefficients(
             c0, c1, s00, s01, s11, v_des=v_des, v_nom=v_nom, w=w, h=h,

@@ -189,7 +189,7 @@ class AffinePosterior:
         """
         queries = self._as_queries(z)
         if queries.ndim == 1:
-            return AffineForm(*self._affine_form_one(queries, queries.tolist()))
+            return AffineForm._make(self._affine_form_one(queries, queries.tolist()))
         bytes_per_row = 8 * (self._m + 1) * self.num_train
         rows = max(_BATCH_CHUNK_MIN_ROWS, _BATCH_CHUNK_BYTES // bytes_per_row)
         parts = [
