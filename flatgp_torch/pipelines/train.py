@@ -37,6 +37,7 @@ from threadpoolctl import threadpool_limits
 
 from flatgp_torch.config import ExperimentConfig, KernelConfig
 from flatgp_torch.control.controllers import make_controller
+from flatgp_torch.control.settings import FilterSettings
 from flatgp_torch.data import TrainingData, evenly_spaced_indices
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.posterior import load_posterior
@@ -179,16 +180,12 @@ def _block_kernel(spec: KernelConfig, n: int) -> Any:
     return gpytorch.kernels.ScaleKernel(base)
 
 
-#: The paper's :math:`\beta^{1/2}` (section V), for the coverage check without an SOCP entry.
-PAPER_BETA_HALF = 2.0
-
-
 def _beta_half(config: ExperimentConfig) -> float:
-    """The SOCP's beta^(1/2): the first ``socp`` entry's, else the paper's."""
+    """The SOCP's beta^(1/2): the first ``socp`` entry's, else the filter default (the paper's)."""
     for entry in config.controllers:
         if entry.name == "socp" and "beta_half" in entry.params:
             return float(entry.params["beta_half"])
-    return PAPER_BETA_HALF
+    return FilterSettings().beta_half
 
 
 def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
