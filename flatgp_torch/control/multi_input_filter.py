@@ -1,0 +1,285 @@
+r"""The multi-input stability filter (DESIGN §5) with optional flat-state chance constraints.
+
+For ``p`` flat outputs (one GP each: :math:`\mu_i(u) = c_i \cdot [1, u]`,
+:math:`\sigma_i^2(u) = [1, u]^\top \Sigma_i [1, u]`) and ``m`` inputs,
+
+.. math::
+
+    \min_{u, d, s}\; \sum_i (\mu_i(u) - v_{des,i})^2 + \sum_i \sigma_i^2(u) + \rho d^2
+    + \textstyle\sum_j \rho_j s_j^2
+
+    \text{s.t.}\quad 2 w \cdot (\mu(u) - v_{nom}) + 2 \beta^{1/2}
+    \sqrt{\textstyle\sum_i w_i^2 \sigma_i^2(u)} \le h + d, \qquad u_{min} \le u \le u_{max},
+
+    \qquad a_j^\top (A_d z + B_d \mu(u)) + \Phi^{-1}(1 - \epsilon_j)
+    \sqrt{\textstyle\sum_i (B_d^\top a_j)_i^2 \sigma_i^2(u)} \le b_j + s_j,
+
+with :math:`w = B^\top P e`, :math:`h = e^\top (S - c_3 P) e` (independent GPs:
+:math:`\mathrm{Var}[w \cdot v] = \sum_i w_i^2 \sigma_i^2`) and the chance constraints of
+:mod:`~flatgp_torch.control.chance_constraints`. For ``p = m = 1`` without chance constraints
+this is the scalar filter of :mod:`~flatgp_torch.control.socp`.
+
+Two paths return the same :class:`MultiInputSolution`:
+
+* ``method="clarabel"``: the reference, a DPP cvxpy problem built once per structure and
+  solved by Clarabel (:mod:`~flatgp_torch.control.multi_input_cvxpy`);
+* ``method="direct"``: Clarabel's own API on a persistent solver with data updates
+  (:mod:`~flatgp_torch.control.multi_input_direct`), preceded by an exact shortcut: when the
+  unconstrained minimiser of the tracking objective lies inside the bounds and meets every cone
+  without slack, it is the optimum (all KKT conditions hold with zero multipliers).
+
+Statuses as in :mod:`~flatgp_torch.control.socp`: ``optimal``, ``optimal_inaccurate``, the
+``_retried`` variants (the solve repeated with ``equilibrate_enable=False`` after a failure) and
+``fallback:<reason>`` (``nonfinite_input``, ``no_input_effect`` when :math:`u` changes no
+prediction, ``solver_error``, ``nonfinite_solution`` or the solver's own status). The fallback
+input is the unconstrained minimiser clipped to the bounds
+(:func:`~flatgp_torch.control.multi_input_problem.fallback_input`); a fallback never raises, only
+malformed arguments raise ``ValueError``. The slacks reported are always those the returned input
+needs, :math:`\max(e_r(u), 0)`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
+from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem, FilterStructure
+from flatgp_torch.control.multi_input_direct import DirectFilterProblem
+from flatgp_torch.control.multi_input_problem import (
+    FilterData,
+    fallback_input,
+    filter_data,
+    row_excess,
+)
+from flatgp_torch.control.settings import FilterSettings
+from flatgp_torch.control.socp import (
+    FALLBACK_NO_INPUT_EFFECT,
+    FALLBACK_NONFINITE_INPUT,
+    RETRIED_SUFFIX,
+    STATUS_OPTIMAL,
+    FilterSolution,
+)
+
+__all__ = [
+    "MULTI_INPUT_METHODS",
+    "MultiInputFilter",
+    "MultiInputSolution",
+    "solve_multi_input_filter",
+]
+
+FloatArray = NDArray[np.float64]
+MultiInputMethod = Literal["direct", "clarabel"]
+MULTI_INPUT_METHODS: tuple[MultiInputMethod, ...] = ("direct", "clarabel")
+_PROBLEMS = {"direct": DirectFilterProblem, "clarabel": CvxpyFilterProblem}
+
+
+@dataclass(frozen=True)
+class MultiInputSolution(FilterSolution):
+    r"""A :class:`~flatgp_torch.control.socp.FilterSolution` with ``u`` of shape ``(m,)``.
+
+    Attributes:
+        chance_slacks: ``(J,)`` the slacks :math:`s_j` of the chance constraints (empty without).
+    """
+
+    chance_slacks: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+
+def _bounds(value: ArrayLike | None, m: int, infinity: float, name: str) -> FloatArray:
+    if value is None:
+        return np.full(m, infinity)
+    bound = np.broadcast_to(np.asarray(value, dtype=np.float64), (m,)).copy()
+    if np.isnan(bound).any() or (bound == -infinity).any():
+        raise ValueError(f"{name} must be numbers below {infinity} (or None), got {value!r}")
+    return bound
+
+
+@functools.lru_cache(maxsize=64)
+def _shared_problem(method: MultiInputMethod, structure: FilterStructure) -> Any:
+    return _PROBLEMS[method](structure)
+
+
+class MultiInputFilter:
+    r"""The filter for fixed dimensions, bounds, weights and chance constraints; :meth:`solve` per step.
+
+    Args:
+        num_outputs: ``p``; num_inputs: ``m``.
+        u_min, u_max: ``(m,)`` bounds (or scalars broadcast to ``(m,)``); ``None`` or
+            :math:`\mp\infty` entries leave that side unbounded.
+        beta_half, rho: as :class:`~flatgp_torch.control.settings.FilterSettings` (validated there).
+        chance: flat-state chance constraints (their ``B_d`` must have ``p`` columns), or ``None``.
+        method: ``"direct"`` (default) or ``"clarabel"`` (:data:`MULTI_INPUT_METHODS`).
+        **solver_settings: Clarabel settings (``max_iter``, ``tol_gap_abs``, ...). Without them the
+            solver of a structure is shared by every filter of that structure (not thread-safe).
+    """
+
+    def __init__(
+        self,
+        num_outputs: int,
+        num_inputs: int,
+        *,
+        u_min: ArrayLike | None = None,
+        u_max: ArrayLike | None = None,
+        beta_half: float = FilterSettings.beta_half,
+        rho: float = FilterSettings.rho,
+        chance: FlatStateChanceConstraints | None = None,
+        method: MultiInputMethod = "direct",
+        **solver_settings: Any,
+    ) -> None:
+        settings = FilterSettings(beta_half=beta_half, rho=rho)
+        for name, value in (("num_outputs", num_outputs), ("num_inputs", num_inputs)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if method not in MULTI_INPUT_METHODS:
+            raise ValueError(f"method must be one of {MULTI_INPUT_METHODS}, got {method!r}")
+        if chance is not None and chance.num_outputs != num_outputs:
+            raise ValueError(
+                f"the chance constraints' B_d has {chance.num_outputs} columns, expected p = {num_outputs}"
+            )
+        self.p, self.m = int(num_outputs), int(num_inputs)
+        self.u_min = _bounds(u_min, self.m, -math.inf, "u_min")
+        self.u_max = _bounds(u_max, self.m, math.inf, "u_max")
+        if not (self.u_min <= self.u_max).all():
+            raise ValueError(f"u_min must be <= u_max, got {self.u_min} and {self.u_max}")
+        self.beta_half, self.rho = settings.beta_half, settings.rho
+        self.chance = chance if chance is not None and len(chance) else None
+        self.method = method
+        rows = 1 + (len(self.chance) if self.chance is not None else 0)
+        structure: FilterStructure = (
+            self.p, self.m, rows,
+            tuple(np.isfinite(self.u_min).tolist()), tuple(np.isfinite(self.u_max).tolist()),
+        )  # fmt: skip
+        if solver_settings:
+            self._problem = _PROBLEMS[method](structure)
+        else:
+            self._problem = _shared_problem(method, structure)
+        self._attempts = [solver_settings]
+        if solver_settings.get("equilibrate_enable", True):
+            self._attempts.append({**solver_settings, "equilibrate_enable": False})
+
+    def _arrays(
+        self, c: ArrayLike, sigma: ArrayLike, vectors: Iterable[ArrayLike], z: ArrayLike | None
+    ) -> tuple[FloatArray, ...]:
+        p, width = self.p, self.m + 1
+        c = np.asarray(c, dtype=np.float64)
+        sigma = np.asarray(sigma, dtype=np.float64)
+        if c.size != p * width or sigma.size != p * width * width:  # (m+1,) is accepted for p = 1
+            raise ValueError(
+                f"expected c {(p, width)} and Sigma {(p, width, width)}, got {c.shape} and {sigma.shape}"
+            )
+        arrays = [c.reshape(p, width), sigma.reshape(p, width, width)]
+        for name, value in zip(("v_des", "v_nom", "w"), vectors, strict=True):
+            vector = np.asarray(value, dtype=np.float64)
+            if vector.size != p:
+                raise ValueError(f"{name} must have p = {p} entries, got shape {vector.shape}")
+            arrays.append(vector.reshape(p))
+        if self.chance is not None:
+            size = self.chance.A_d.shape[0]
+            state = None if z is None else np.asarray(z, dtype=np.float64)
+            if state is None or state.shape != (size,):
+                raise ValueError(f"z must be the stacked flat state of shape ({size},), got {z!r}")
+            arrays.append(state)
+        return tuple(arrays)
+
+    def solve(
+        self,
+        c: ArrayLike,
+        Sigma: ArrayLike,
+        *,
+        v_des: ArrayLike,
+        v_nom: ArrayLike,
+        w: ArrayLike,
+        h: float,
+        z: ArrayLike | None = None,
+    ) -> MultiInputSolution:
+        """Solve one step: ``c`` (p, m+1), ``Sigma`` (p, m+1, m+1), ``v_des``/``v_nom``/``w`` (p,),
+        ``h``, ``z`` the stacked flat state (required with chance constraints). Never raises on data."""
+        start = time.perf_counter()
+        c, sigma, v_des, v_nom, w, *state = self._arrays(c, Sigma, (v_des, v_nom, w), z)
+        data = filter_data(
+            c, sigma, v_des=v_des, v_nom=v_nom, w=w, h=float(h), beta_half=self.beta_half,
+            rho=self.rho, chance=self.chance, z=state[0] if state else None,
+        )  # fmt: skip
+        if not (data.finite and math.isfinite(float(h))):
+            return self._result(data, fallback_input(data, self.u_min, self.u_max),
+                                FALLBACK_NONFINITE_INPUT, start, finite=False)  # fmt: skip
+        if not np.trace(data.hessian) > 0.0:
+            return self._fallback(data, FALLBACK_NO_INPUT_EFFECT, start)
+        if self.method == "direct":
+            free = _free_minimiser(data, self.u_min, self.u_max)
+            if free is not None:
+                return self._result(data, free, STATUS_OPTIMAL, start)
+        failure = ""
+        for attempt, settings in enumerate(self._attempts):
+            u, label = self._problem.run(data, self.u_min, self.u_max, settings)
+            if u is None:
+                failure = label
+                continue
+            return self._result(data, u, label + (RETRIED_SUFFIX if attempt else ""), start)
+        return self._fallback(data, failure, start)
+
+    def _fallback(self, data: FilterData, status: str, start: float) -> MultiInputSolution:
+        return self._result(data, fallback_input(data, self.u_min, self.u_max), status, start)
+
+    def _result(
+        self, data: FilterData, u: FloatArray, status: str, start: float, *, finite: bool = True
+    ) -> MultiInputSolution:
+        """Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs."""
+        u = np.minimum(np.maximum(u, self.u_min), self.u_max)
+        if finite:
+            slacks = np.maximum(row_excess(data, u), 0.0)
+        else:
+            slacks = np.full(len(data.weights), math.nan)
+        return MultiInputSolution(
+            u, float(slacks[0]), status, time.perf_counter() - start, chance_slacks=slacks[1:]
+        )
+
+
+def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray | None:
+    r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`)."""
+    try:
+        factor = np.linalg.cholesky(data.hessian)
+    except np.linalg.LinAlgError:
+        return None
+    u = -0.5 * np.linalg.solve(factor.T, np.linalg.solve(factor, data.gradient))
+    inside = bool(np.all((u >= u_min) & (u <= u_max)) and np.isfinite(u).all())
+    return u if inside and bool(np.all(row_excess(data, u) <= 0.0)) else None
+
+
+def solve_multi_input_filter(
+    c: ArrayLike,
+    Sigma: ArrayLike,
+    *,
+    v_des: ArrayLike,
+    v_nom: ArrayLike,
+    w: ArrayLike,
+    h: float,
+    u_min: ArrayLike | None = None,
+    u_max: ArrayLike | None = None,
+    beta_half: float = FilterSettings.beta_half,
+    rho: float = FilterSettings.rho,
+    method: MultiInputMethod = "direct",
+    chance: FlatStateChanceConstraints | None = None,
+    z: ArrayLike | None = None,
+) -> MultiInputSolution:
+    r"""Solve the filter once; ``p`` and ``m`` are read from ``c`` (shape ``(p, m+1)``; ``(m+1,)`` is p = 1).
+
+    Arguments as :meth:`MultiInputFilter.solve` and :class:`MultiInputFilter`. The solver of each
+    structure is built once and reused; a control loop builds a :class:`MultiInputFilter` once.
+    """
+    shape = np.shape(c)
+    if len(shape) not in (1, 2) or shape[-1] < 2:
+        raise ValueError(f"c must have shape (p, m + 1) or (m + 1,) with m >= 1, got {shape}")
+    p, width = (1, shape[0]) if len(shape) == 1 else shape
+    solver = MultiInputFilter(
+        p, width - 1, u_min=u_min, u_max=u_max, beta_half=beta_half, rho=rho, chance=chance,
+        method=method,
+    )  # fmt: skip
+    return solver.solve(c, Sigma, v_des=v_des, v_nom=v_nom, w=w, h=h, z=z)
