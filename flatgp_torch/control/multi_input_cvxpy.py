@@ -57,7 +57,7 @@ class CvxpyFilterProblem:
         self._cost = cp.Parameter((p * (m + 2), width), name="cost_factor")
         self._weights = cp.Parameter(rows, nonneg=True, name="weights")
         self._linear = cp.Parameter((rows, width), name="linear")
-        self._factors = [cp.Parameter((p * width, width), name=f"factor_{r}") for r in range(rows)]
+        self._factors = [cp.Parameter((width, width), name=f"factor_{r}") for r in range(rows)]
         self._lower = cp.Parameter(len(self._lower_index), name="u_min")
         self._upper = cp.Parameter(len(self._upper_index), name="u_max")
         x = cp.hstack([np.ones(1), self._u])

@@ -62,8 +62,8 @@ class DirectFilterProblem:
     """
 
     def __init__(self, structure: FilterStructure) -> None:
-        p, m, rows, lower_finite, upper_finite = structure
-        cone_size = 1 + p * (m + 1)
+        _, m, rows, lower_finite, upper_finite = structure
+        cone_size = m + 2
         self._m, self._rows = m, rows
         self._lower_index = np.flatnonzero(lower_finite)
         self._upper_index = np.flatnonzero(upper_finite)

@@ -55,7 +55,9 @@ class FilterData:
     Attributes:
         cost_factor: ``(p (m + 2), m + 1)`` :math:`M`, objective :math:`\lVert M x \rVert^2`.
         hessian: ``(m, m)`` :math:`Q = (M^\top M)_{uu}`; gradient: ``(m,)`` :math:`2 (M^\top M)_{u0}`.
-        linear: ``(J + 1, m + 1)`` :math:`\kappa_r`; factor: ``(J + 1, p (m + 1), m + 1)`` :math:`L_r`.
+        linear: ``(J + 1, m + 1)`` :math:`\kappa_r`; factor: ``(J + 1, m + 1, m + 1)`` :math:`L_r`,
+            the triangular QR factor of the stacked :math:`q_r |g_{ri}| R_i` (same norm of
+            :math:`L_r x`, a cone of size :math:`m + 2` instead of :math:`p (m + 1) + 1`).
         weights: ``(J + 1,)`` slack weights :math:`\rho, \rho_1, \dots, \rho_J`.
         coupled: ``(J + 1,)`` whether row :math:`r` depends on :math:`u` at all.
     """
@@ -125,7 +127,10 @@ def filter_data(
         linear = g @ c
         linear[:, 0] += offsets
         scale = np.abs(g) * np.array(quantiles)[:, None]
-        factor = (scale[:, :, None, None] * root[None]).reshape(len(g), p * width, width)
+        stacked = (scale[:, :, None, None] * root[None]).reshape(len(g), p * width, width)
+        factor = (
+            np.linalg.qr(stacked, mode="r") if np.isfinite(stacked).all() else stacked[:, :width]
+        )
     coupled = np.any(linear[:, 1:] != 0.0, axis=1) | np.any(factor[:, :, 1:] != 0.0, axis=(1, 2))
     return FilterData(
         cost_factor, gram[1:, 1:], 2.0 * gram[1:, 0], linear, factor, np.array(weights), coupled

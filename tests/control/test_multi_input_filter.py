@@ -1,0 +1,224 @@
+"""The multi-input filter against independent truth.
+
+* scipy's L-BFGS-B (many starts) on the eliminated-slack objective written from the problem
+  statement (tests/helpers/multi_input_reference.py): our objective is never worse beyond the
+  solver tolerance, for both paths and every degenerate family;
+* p = m = 1: the scalar filter's exact 1-D solver (``solve_filter(method="exact")``);
+* the chance constraints: their discretisation against ``scipy.linalg.expm`` and their probability
+  against Monte Carlo sampling of the GP's flat input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.linalg import expm
+
+from flatgp_torch.control.chance_constraints import (
+    ChanceConstraint,
+    FlatStateChanceConstraints,
+    discretised_integrator_chains,
+)
+from flatgp_torch.control.multi_input_filter import (
+    MULTI_INPUT_METHODS,
+    MultiInputFilter,
+    solve_multi_input_filter,
+)
+from flatgp_torch.control.socp import solve_filter
+from tests.helpers.budget import examples
+from tests.helpers.multi_input_reference import (
+    FAMILIES,
+    Instance,
+    objective,
+    random_instance,
+    reference_minimum,
+)
+
+RELATIVE_GAP = 1e-5
+"""Objective gap allowed to the scipy reference: Clarabel's default tolerances (DESIGN §3)."""
+
+
+def chance_of(instance: Instance) -> FlatStateChanceConstraints | None:
+    if not instance.chance:
+        return None
+    constraints = tuple(
+        ChanceConstraint(a=tuple(a), b=b, epsilon=eps, slack_weight=weight)
+        for a, b, eps, weight in instance.chance
+    )
+    return FlatStateChanceConstraints(instance.a_d, instance.b_d, constraints)
+
+
+def solve(instance: Instance, method: str):
+    return solve_multi_input_filter(
+        instance.c, instance.sigma, **instance.kwargs(), u_min=instance.u_min,
+        u_max=instance.u_max, method=method, chance=chance_of(instance), z=instance.z,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("method", MULTI_INPUT_METHODS)
+@settings(max_examples=examples(60), deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES))
+def test_objective_matches_an_independent_solver(method: str, seed: int, family: str) -> None:
+    rng = np.random.default_rng(seed)
+    instance = random_instance(rng, family)
+    solution = solve(instance, method)
+    assert not solution.fallback, solution.status
+    assert np.all(solution.u >= instance.u_min) and np.all(solution.u <= instance.u_max)
+    ours = objective(instance, solution.u)
+    reference, _ = reference_minimum(instance, rng)
+    assert ours <= reference + RELATIVE_GAP * (1.0 + abs(reference)), (ours, reference)
+    # the slacks reported are the ones the returned input needs
+    assert solution.d >= 0.0 and np.all(solution.chance_slacks >= 0.0)
+    assert len(solution.chance_slacks) == len(instance.chance)
+
+
+@settings(max_examples=examples(200), deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), family=st.sampled_from(FAMILIES[:5]))
+def test_single_input_single_output_reproduces_the_scalar_exact_filter(
+    seed: int, family: str
+) -> None:
+    rng = np.random.default_rng(seed)
+    instance = random_instance(rng, family, p=1, m=1)
+    bounds = {"u_min": float(instance.u_min[0]), "u_max": float(instance.u_max[0])}
+    scalar = solve_filter(
+        instance.c[0], instance.sigma[0], v_des=float(instance.v_des[0]),
+        v_nom=float(instance.v_nom[0]), w=float(instance.w[0]), h=instance.h, **bounds,
+        method="exact",
+    )  # fmt: skip
+    ours = solve_multi_input_filter(instance.c[0], instance.sigma[0], **instance.kwargs(), **bounds)
+    exact_value = objective(instance, np.array([scalar.u]))
+    ours_value = objective(instance, ours.u)
+    assert ours.u.shape == (1,)
+    assert ours_value <= exact_value + RELATIVE_GAP * (1.0 + abs(exact_value))
+    assert math.isclose(ours.d, scalar.d, rel_tol=1e-3, abs_tol=1e-5)
+
+
+@pytest.mark.parametrize("method", MULTI_INPUT_METHODS)
+def test_nonfinite_data_fall_back_to_the_clipped_zero_without_raising(method: str) -> None:
+    instance = random_instance(np.random.default_rng(0), "generic")
+    instance.c[1, 2] = math.nan
+    solution = solve(instance, method)
+    assert solution.status == "fallback:nonfinite_input"
+    np.testing.assert_array_equal(solution.u, np.clip(0.0, instance.u_min, instance.u_max))
+    assert math.isnan(solution.d)
+
+
+@pytest.mark.parametrize("method", MULTI_INPUT_METHODS)
+def test_no_input_effect_falls_back(method: str) -> None:
+    instance = random_instance(np.random.default_rng(1), "generic")
+    instance.c[:, 1:] = 0.0
+    instance.sigma[:] = 0.0
+    instance.sigma[:, 0, 0] = 0.5
+    solution = solve(instance, method)
+    assert solution.status == "fallback:no_input_effect"
+    assert solution.fallback
+    np.testing.assert_array_equal(solution.u, np.clip(0.0, instance.u_min, instance.u_max))
+
+
+def test_solver_failure_falls_back_to_the_clipped_unconstrained_minimiser() -> None:
+    instance = random_instance(np.random.default_rng(2), "active")
+    solver = MultiInputFilter(2, 2, u_min=instance.u_min, u_max=instance.u_max, max_iter=1)
+    solution = solver.solve(instance.c, instance.sigma, **instance.kwargs())
+    assert solution.status == "fallback:max_iterations"
+    gram = sum(
+        np.outer(r, r) for r in np.vstack([instance.c - np.outer(instance.v_des, [1, 0, 0])])
+    )
+    gram = gram + instance.sigma.sum(axis=0)
+    free = np.linalg.solve(gram[1:, 1:], -gram[1:, 0])
+    np.testing.assert_allclose(
+        solution.u, np.clip(free, instance.u_min, instance.u_max), rtol=1e-10
+    )
+
+
+@pytest.mark.parametrize(
+    ("arguments", "message"),
+    [
+        ({"u_min": [1.0, 0.0], "u_max": [0.0, 0.0]}, "u_min must be <= u_max"),
+        ({"u_min": [math.nan, 0.0]}, "u_min"),
+        ({"rho": 0.0}, "rho"),
+        ({"beta_half": -1.0}, "beta_half"),
+        ({"method": "exact"}, "method"),
+    ],
+)
+def test_malformed_settings_raise(arguments: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        MultiInputFilter(2, 2, **arguments)
+
+
+def test_malformed_shapes_raise() -> None:
+    instance = random_instance(np.random.default_rng(3), "generic")
+    solver = MultiInputFilter(2, 2)
+    with pytest.raises(ValueError, match="expected c"):
+        solver.solve(instance.c[:, :2], instance.sigma, **instance.kwargs())
+    with pytest.raises(ValueError, match="w must have p = 2"):
+        solver.solve(instance.c, instance.sigma, **{**instance.kwargs(), "w": [1.0]})
+
+
+def test_chance_constraints_need_the_flat_state() -> None:
+    instance = random_instance(np.random.default_rng(4), "chance")
+    solver = MultiInputFilter(2, 2, chance=chance_of(instance))
+    with pytest.raises(ValueError, match="z must be the stacked flat state"):
+        solver.solve(instance.c, instance.sigma, **instance.kwargs())
+
+
+def test_discretised_integrator_chains_equal_the_matrix_exponential() -> None:
+    orders, dt = (3, 2), 0.07
+    a_d, b_d = discretised_integrator_chains(orders, dt)
+    size = sum(orders)
+    continuous = np.zeros((size + 2, size + 2))  # [A B; 0 0], exponentiated: [A_d B_d; 0 I]
+    continuous[:3, :3] = np.eye(3, k=1)
+    continuous[3:5, 3:5] = np.eye(2, k=1)
+    continuous[2, size] = continuous[4, size + 1] = 1.0
+    exponential = expm(continuous * dt)
+    np.testing.assert_allclose(a_d, exponential[:size, :size], atol=1e-15)
+    np.testing.assert_allclose(b_d, exponential[:size, size:], atol=1e-15)
+
+
+def test_chance_constraint_holds_with_its_probability_by_monte_carlo() -> None:
+    """The cone binds at the optimum: P[a^T z_next > b + s] = epsilon, s the reported slack."""
+    rng = np.random.default_rng(5)
+    a_d, b_d = discretised_integrator_chains((3, 3), 0.05)
+    z = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    c = np.array([[0.1, 2.0, 0.3], [-0.2, 0.1, 1.5]])
+    root = np.array([[[0.3, 0.1, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.2]]] * 2)
+    sigma = np.swapaxes(root, 1, 2) @ root
+    a = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # velocity of output 1
+    bound = float(a @ a_d @ z)  # the desired input pushes against it
+    constraint = ChanceConstraint(a=tuple(a), b=bound, epsilon=0.1, slack_weight=1e6)
+    chance = FlatStateChanceConstraints(a_d, b_d, (constraint,))
+    solution = solve_multi_input_filter(
+        c, sigma, v_des=[30.0, 0.0], v_nom=[0.0, 0.0], w=[0.0, 0.0], h=1.0, chance=chance, z=z,
+    )  # fmt: skip
+    slack = solution.chance_slacks[0]
+    assert slack > 0.0  # the desired input would violate it
+    x = np.concatenate([[1.0], solution.u])
+    v = c @ x + rng.standard_normal((400_000, 2)) * np.sqrt(np.einsum("i,pij,j->p", x, sigma, x))
+    violation = np.mean((a_d @ z + v @ b_d.T) @ a > bound + slack)
+    assert violation == pytest.approx(0.1, abs=0.004)  # binding: 4 binomial standard deviations
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ({"a": [1.0], "b": 0.0, "epsilon": 0.6}, "epsilon"),
+        ({"a": [0.0, 0.0], "b": 0.0, "epsilon": 0.1}, "not all 0"),
+        ({"a": [1.0], "b": math.inf, "epsilon": 0.1}, "b must be finite"),
+        ({"a": [1.0], "b": 0.0, "epsilon": 0.1, "slack_weight": -1.0}, "slack_weight"),
+        ({"a": [1.0], "b": 0.0, "epsilon": 0.1, "weight": 1.0}, "unknown"),
+        ({"a": [1.0], "epsilon": 0.1}, "missing"),
+        ({"a": [1.0], "b": "x", "epsilon": 0.1}, "b must be a number"),
+    ],
+)
+def test_chance_constraint_spec_is_validated(spec: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        ChanceConstraint.from_mapping(spec)
+
+
+def test_chance_constraint_dimension_mismatch_names_the_constraint() -> None:
+    a_d, b_d = discretised_integrator_chains((2, 2), 0.01)
+    with pytest.raises(ValueError, match="chance constraint 0: a has length 3"):
+        FlatStateChanceConstraints(a_d, b_d, (ChanceConstraint(a=(1.0, 0, 0), b=0.0, epsilon=0.1),))
