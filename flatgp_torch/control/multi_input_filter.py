@@ -30,7 +30,8 @@ Two paths return the same :class:`MultiInputSolution`:
 
 Statuses as in :mod:`~flatgp_torch.control.socp`: ``optimal``, ``optimal_inaccurate``, the
 ``_retried`` variants (the solve repeated with ``equilibrate_enable=False`` after a failure) and
-``fallback:<reason>`` (``nonfinite_input``, ``no_input_effect`` when :math:`u` changes no
+``fallback:<reason>`` (``nonfinite_input``: NaN or infinity in the data, the input is then 0
+clipped to the bounds and every slack NaN; ``no_input_effect`` when :math:`u` changes no
 prediction, ``solver_error``, ``nonfinite_solution`` or the solver's own status). The fallback
 input is the unconstrained minimiser clipped to the bounds
 (:func:`~flatgp_torch.control.multi_input_problem.fallback_input`); a fallback never raises, only
@@ -203,13 +204,19 @@ class MultiInputFilter:
         ``h``, ``z`` the stacked flat state (required with chance constraints). Never raises on data."""
         start = time.perf_counter()
         c, sigma, v_des, v_nom, w, *state = self._arrays(c, Sigma, (v_des, v_nom, w), z)
+        h = float(h)
+        if not (
+            math.isfinite(h)
+            and all(np.isfinite(x).all() for x in (c, sigma, v_des, v_nom, w, *state))
+        ):
+            u = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
+            slacks = np.full(1 + (len(self.chance) if self.chance is not None else 0), math.nan)
+            return MultiInputSolution(u, math.nan, FALLBACK_NONFINITE_INPUT,
+                                      time.perf_counter() - start, chance_slacks=slacks[1:])  # fmt: skip
         data = filter_data(
-            c, sigma, v_des=v_des, v_nom=v_nom, w=w, h=float(h), beta_half=self.beta_half,
+            c, sigma, v_des=v_des, v_nom=v_nom, w=w, h=h, beta_half=self.beta_half,
             rho=self.rho, chance=self.chance, z=state[0] if state else None,
         )  # fmt: skip
-        if not (data.finite and math.isfinite(float(h))):
-            return self._result(data, fallback_input(data, self.u_min, self.u_max),
-                                FALLBACK_NONFINITE_INPUT, start, finite=False)  # fmt: skip
         if not np.trace(data.hessian) > 0.0:
             return self._fallback(data, FALLBACK_NO_INPUT_EFFECT, start)
         if self.method == "direct":
@@ -229,14 +236,11 @@ class MultiInputFilter:
         return self._result(data, fallback_input(data, self.u_min, self.u_max), status, start)
 
     def _result(
-        self, data: FilterData, u: FloatArray, status: str, start: float, *, finite: bool = True
+        self, data: FilterData, u: FloatArray, status: str, start: float
     ) -> MultiInputSolution:
         """Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs."""
         u = np.minimum(np.maximum(u, self.u_min), self.u_max)
-        if finite:
-            slacks = np.maximum(row_excess(data, u), 0.0)
-        else:
-            slacks = np.full(len(data.weights), math.nan)
+        slacks = np.maximum(row_excess(data, u), 0.0)
         return MultiInputSolution(
             u, float(slacks[0]), status, time.perf_counter() - start, chance_slacks=slacks[1:]
         )
@@ -245,10 +249,9 @@ class MultiInputFilter:
 def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray | None:
     r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`)."""
     try:
-        factor = np.linalg.cholesky(data.hessian)
-    except np.linalg.LinAlgError:
+        u = np.linalg.solve(data.hessian, -0.5 * data.gradient)
+    except np.linalg.LinAlgError:  # exactly singular: the minimiser is not unique, let the solver pick
         return None
-    u = -0.5 * np.linalg.solve(factor.T, np.linalg.solve(factor, data.gradient))
     inside = bool(np.all((u >= u_min) & (u <= u_max)) and np.isfinite(u).all())
     return u if inside and bool(np.all(row_excess(data, u) <= 0.0)) else None
 

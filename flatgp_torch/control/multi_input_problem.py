@@ -70,14 +70,6 @@ class FilterData:
     weights: FloatArray
     coupled: NDArray[np.bool_]
 
-    @property
-    def finite(self) -> bool:
-        return bool(
-            np.isfinite(self.cost_factor).all()
-            and np.isfinite(self.linear).all()
-            and np.isfinite(self.factor).all()
-        )
-
 
 def _psd_factor(sigma: FloatArray) -> FloatArray:
     r""":math:`R_i` with :math:`R_i^\top R_i` the PSD projection of the symmetrised :math:`\Sigma_i`."""
@@ -98,42 +90,30 @@ def filter_data(
     chance: FlatStateChanceConstraints | None = None,
     z: FloatArray | None = None,
 ) -> FilterData:
-    """Reduce validated arrays (``c`` (p, m+1), ``sigma`` (p, m+1, m+1), ...) to :class:`FilterData`.
-
-    Non-finite data propagate into the result (:attr:`FilterData.finite` is then False).
-    """
+    """Reduce validated, finite arrays (``c`` (p, m+1), ``sigma`` (p, m+1, m+1), ...) to :class:`FilterData`."""
     p, width = c.shape
-    with np.errstate(invalid="ignore", over="ignore"):
-        if np.isfinite(sigma).all():
-            root = _psd_factor(sigma)
-        else:
-            root = np.full_like(sigma, np.nan)
-        shifted = c.copy()
-        shifted[:, 0] -= v_des
-        cost_factor = np.concatenate([shifted, root.reshape(p * width, width)])
-        gram = cost_factor.T @ cost_factor
-        input_weights, offsets, quantiles, weights = (
-            [2.0 * w],
-            [-2.0 * (w @ v_nom) - h],
-            [beta_half],
-            [rho],
-        )
-        if chance is not None and len(chance):
-            input_weights.extend(chance.input_weights)
-            offsets.extend(chance.state_terms(z))
-            quantiles.extend(chance.quantiles)
-            weights.extend(chance.slack_weights)
-        g = np.array(input_weights)
-        linear = g @ c
-        linear[:, 0] += offsets
-        scale = np.abs(g) * np.array(quantiles)[:, None]
-        stacked = (scale[:, :, None, None] * root[None]).reshape(len(g), p * width, width)
-        factor = (
-            np.linalg.qr(stacked, mode="r") if np.isfinite(stacked).all() else stacked[:, :width]
-        )
+    root = _psd_factor(sigma)
+    shifted = c.copy()
+    shifted[:, 0] -= v_des
+    cost_factor = np.concatenate([shifted, root.reshape(p * width, width)])
+    gram = cost_factor.T @ cost_factor
+    g = 2.0 * w[None]
+    linear = g @ c
+    linear[0, 0] -= 2.0 * (w @ v_nom) + h
+    scale = beta_half * np.abs(g)
+    weights = np.array([rho])
+    if chance is not None and len(chance):
+        g = np.concatenate([g, chance.input_weights])
+        chance_linear = chance.input_weights @ c
+        chance_linear[:, 0] += chance.state_terms(z)
+        linear = np.concatenate([linear, chance_linear])
+        scale = np.concatenate([scale, chance.quantiles[:, None] * np.abs(chance.input_weights)])
+        weights = np.concatenate([weights, chance.slack_weights])
+    stacked = (scale[:, :, None, None] * root[None]).reshape(len(g), p * width, width)
+    factor = np.linalg.qr(stacked, mode="r")
     coupled = np.any(linear[:, 1:] != 0.0, axis=1) | np.any(factor[:, :, 1:] != 0.0, axis=(1, 2))
     return FilterData(
-        cost_factor, gram[1:, 1:], 2.0 * gram[1:, 0], linear, factor, np.array(weights), coupled
+        cost_factor, gram[1:, 1:], 2.0 * gram[1:, 0], linear, factor, weights, coupled
     )
 
 
@@ -174,13 +154,8 @@ def fallback_input(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> Fl
     r"""The unconstrained minimiser of the tracking objective, clipped to the bounds.
 
     :math:`\arg\min_u \lVert M x \rVert^2` solves :math:`2 Q u = -\text{gradient}`; with a singular
-    :math:`Q` the least-squares (minimum-norm) solution is taken, and 0 where that is not finite.
-    For ``m = 1`` this is the clipped closed form of paper eq. (14).
+    :math:`Q` the least-squares (minimum-norm) solution is taken. For ``m = 1`` this is the
+    clipped closed form of paper eq. (14).
     """
-    with np.errstate(invalid="ignore", over="ignore"):
-        try:
-            target = np.linalg.lstsq(2.0 * data.hessian, -data.gradient, rcond=None)[0]
-        except np.linalg.LinAlgError:
-            target = np.zeros_like(u_min)
-    target = np.where(np.isfinite(target), target, 0.0)
+    target = np.linalg.lstsq(2.0 * data.hessian, -data.gradient, rcond=None)[0]
     return np.minimum(np.maximum(target, u_min), u_max)
