@@ -165,17 +165,43 @@ def test_chance_constraints_need_the_flat_state() -> None:
         solver.solve(instance.c, instance.sigma, **instance.kwargs())
 
 
-def test_discretised_integrator_chains_equal_the_matrix_exponential() -> None:
-    orders, dt = (3, 2), 0.07
-    a_d, b_d = discretised_integrator_chains(orders, dt)
-    size = sum(orders)
-    continuous = np.zeros((size + 2, size + 2))  # [A B; 0 0], exponentiated: [A_d B_d; 0 I]
-    continuous[:3, :3] = np.eye(3, k=1)
-    continuous[3:5, 3:5] = np.eye(2, k=1)
-    continuous[2, size] = continuous[4, size + 1] = 1.0
+@settings(max_examples=examples(50), deadline=None)
+@given(
+    orders=st.lists(st.integers(1, 5), min_size=1, max_size=3),
+    dt=st.floats(1e-4, 0.5),
+)
+def test_discretised_integrator_chains_equal_the_matrix_exponential(orders, dt) -> None:
+    size, p = sum(orders), len(orders)
+    continuous = np.zeros((size + p, size + p))  # [A B; 0 0], exponentiated: [A_d B_d; 0 I]
+    start = 0
+    for output, order in enumerate(orders):
+        continuous[start : start + order, start : start + order] = np.eye(order, k=1)
+        continuous[start + order - 1, size + output] = 1.0
+        start += order
     exponential = expm(continuous * dt)
-    np.testing.assert_allclose(a_d, exponential[:size, :size], atol=1e-15)
-    np.testing.assert_allclose(b_d, exponential[:size, size:], atol=1e-15)
+    a_d, b_d = discretised_integrator_chains(orders, dt)
+    np.testing.assert_allclose(a_d, exponential[:size, :size], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(b_d, exponential[:size, size:], rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("method", MULTI_INPUT_METHODS)
+def test_without_input_in_the_clf_its_slack_is_fixed_by_the_data(method: str) -> None:
+    for seed in range(20):
+        instance = random_instance(np.random.default_rng(seed), "w_zero")
+        solution = solve(instance, method)
+        assert solution.status.startswith("optimal")
+        assert solution.d == max(-instance.h, 0.0)
+
+
+def test_one_problem_per_structure_whatever_the_bound_values() -> None:
+    first = MultiInputFilter(2, 2, u_min=[-1.0, -2.0], u_max=[1.0, 3.0], method="clarabel")
+    second = MultiInputFilter(
+        2, 2, u_min=[-5.0, 0.0], u_max=[0.0, 0.0], rho=10.0, method="clarabel"
+    )
+    other = MultiInputFilter(2, 2, u_min=[-5.0, -math.inf], u_max=[0.0, 0.0], method="clarabel")
+    assert first._problem is second._problem
+    assert other._problem is not first._problem
+    assert first._problem.problem.is_dpp()
 
 
 def test_chance_constraint_holds_with_its_probability_by_monte_carlo() -> None:

@@ -1,0 +1,178 @@
+r"""Latency and agreement of the multi-input stability filter, p = m = 2.
+
+Run: ``python benchmarks/bench_multi_input_filter.py`` (``--instances 2000``), and
+``python benchmarks/bench_multi_input_filter.py --agreement 300`` for the agreement table.
+
+**Latency** (default): random instances of the ``generic`` family (bounded inputs; the CLF
+constraint active on some, inactive on others) and of the ``active`` family (a desired flat input
+far from the nominal one: the CLF constraint binds, the exact shortcut never applies), each with
+0 and with 2 flat-state chance constraints. For every instance both paths solve it in turn
+(interleaved, so that a change of load hits them alike), BLAS pinned to one thread; the time is
+``MultiInputSolution.solve_time_s`` (the whole decision: validation, data reduction, solve,
+slacks). Printed: median and 99th percentile per path and the ratio of the medians.
+
+**Agreement** (``--agreement N``): ``N`` random instances of every family of
+``tests/helpers/multi_input_reference.py`` (degenerate ones included), solved by both paths and by
+scipy's L-BFGS-B from 9 starts on the eliminated-slack objective written from the problem
+statement; printed per path: instances, fallbacks, the largest objective gap
+:math:`(J_{ours} - J_{scipy}) / (1 + |J_{scipy}|)` (negative: ours is better), the largest
+projected-gradient (KKT) residual relative to :math:`1 + |J|`, and for p = m = 1 the same gap to
+``solve_filter(method="exact")``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' independent reference
+
+from flatgp_torch.control.chance_constraints import (
+    ChanceConstraint,
+    FlatStateChanceConstraints,
+)
+from flatgp_torch.control.multi_input_filter import (
+    MULTI_INPUT_METHODS,
+    MultiInputFilter,
+    solve_multi_input_filter,
+)
+from flatgp_torch.control.socp import solve_filter
+from tests.helpers.multi_input_reference import (
+    FAMILIES,
+    Instance,
+    kkt_residual,
+    objective,
+    random_instance,
+    reference_minimum,
+)
+
+
+def chance_of(instance: Instance) -> FlatStateChanceConstraints | None:
+    if not instance.chance:
+        return None
+    constraints = tuple(
+        ChanceConstraint(a=tuple(a), b=b, epsilon=eps, slack_weight=weight)
+        for a, b, eps, weight in instance.chance
+    )
+    return FlatStateChanceConstraints(instance.a_d, instance.b_d, constraints)
+
+
+def with_chance(instance: Instance, rng: np.random.Generator) -> Instance:
+    """The same instance with the two chance constraints of the ``chance`` family added."""
+    donor = random_instance(rng, "chance")
+    instance.a_d, instance.b_d, instance.z, instance.chance = (
+        donor.a_d, donor.b_d, donor.z, donor.chance,
+    )  # fmt: skip
+    return instance
+
+
+def latency(instances: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    print(f"load average {os.getloadavg()[0]:.2f}; {instances} instances per row; times in us")
+    print(f"{'family':<10} {'J':>2} {'path':<9} {'median':>8} {'p99':>8} {'fallbacks':>9}")
+    for family in ("generic", "active"):
+        for num_chance in (0, 2):
+            times = {method: [] for method in MULTI_INPUT_METHODS}
+            fallbacks = dict.fromkeys(MULTI_INPUT_METHODS, 0)
+            for _ in range(instances):
+                instance = random_instance(rng, family)
+                if num_chance:
+                    instance = with_chance(instance, rng)
+                for method in MULTI_INPUT_METHODS:
+                    solver = MultiInputFilter(
+                        2, 2, u_min=instance.u_min, u_max=instance.u_max,
+                        chance=chance_of(instance), method=method,
+                    )  # fmt: skip
+                    solution = solver.solve(
+                        instance.c, instance.sigma, **instance.kwargs(), z=instance.z
+                    )
+                    times[method].append(solution.solve_time_s * 1e6)
+                    fallbacks[method] += solution.fallback
+            medians = {}
+            for method in MULTI_INPUT_METHODS:
+                medians[method] = float(np.median(times[method]))
+                p99 = float(np.percentile(times[method], 99))
+                print(
+                    f"{family:<10} {num_chance:>2} {method:<9} {medians[method]:>8.1f} "
+                    f"{p99:>8.1f} {fallbacks[method]:>9}"
+                )
+            ratio = medians["clarabel"] / medians["direct"]
+            print(f"{'':<10} {'':>2} cvxpy/direct median ratio {ratio:.1f}x")
+
+
+def agreement(instances: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    stats = {m: {"n": 0, "fallbacks": 0, "gap": -np.inf, "best": np.inf, "kkt": 0.0}
+             for m in MULTI_INPUT_METHODS}  # fmt: skip
+    for family in FAMILIES:
+        for _ in range(instances):
+            instance = random_instance(rng, family)
+            reference, _ = reference_minimum(instance, rng)
+            for method in MULTI_INPUT_METHODS:
+                solution = solve_multi_input_filter(
+                    instance.c, instance.sigma, **instance.kwargs(), u_min=instance.u_min,
+                    u_max=instance.u_max, method=method, chance=chance_of(instance), z=instance.z,
+                )  # fmt: skip
+                value = objective(instance, solution.u)
+                gap = (value - reference) / (1.0 + abs(reference))
+                entry = stats[method]
+                entry["n"] += 1
+                entry["fallbacks"] += solution.fallback
+                entry["gap"] = max(entry["gap"], gap)
+                entry["best"] = min(entry["best"], gap)
+                residual = kkt_residual(instance, solution.u) / (1.0 + abs(value))
+                entry["kkt"] = max(entry["kkt"], residual)
+    print(
+        f"p = m = 2, {len(FAMILIES)} families x {instances} instances, vs scipy L-BFGS-B (9 starts)"
+    )
+    print(
+        f"{'path':<9} {'instances':>9} {'fallbacks':>9} {'max gap':>10} {'min gap':>10} {'max KKT':>10}"
+    )
+    for method, entry in stats.items():
+        print(
+            f"{method:<9} {entry['n']:>9} {entry['fallbacks']:>9} {entry['gap']:>10.2e} "
+            f"{entry['best']:>10.2e} {entry['kkt']:>10.2e}"
+        )
+    worst = {m: -np.inf for m in MULTI_INPUT_METHODS}
+    count = 0
+    for family in FAMILIES[:5]:
+        for _ in range(instances):
+            instance = random_instance(rng, family, p=1, m=1)
+            bounds = {"u_min": float(instance.u_min[0]), "u_max": float(instance.u_max[0])}
+            scalar = solve_filter(
+                instance.c[0], instance.sigma[0], v_des=float(instance.v_des[0]),
+                v_nom=float(instance.v_nom[0]), w=float(instance.w[0]), h=instance.h, **bounds,
+                method="exact",
+            )  # fmt: skip
+            exact = objective(instance, np.array([scalar.u]))
+            count += 1
+            for method in MULTI_INPUT_METHODS:
+                ours = solve_multi_input_filter(
+                    instance.c[0], instance.sigma[0], **instance.kwargs(), **bounds, method=method
+                )
+                gap = (objective(instance, ours.u) - exact) / (1.0 + abs(exact))
+                worst[method] = max(worst[method], gap)
+    print(f"p = m = 1, {count} instances vs solve_filter(method='exact'): max gap "
+          + ", ".join(f"{m} {g:.2e}" for m, g in worst.items()))  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--instances", type=int, default=2000)
+    parser.add_argument("--agreement", type=int, default=0, metavar="N")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    with threadpool_limits(limits=1):
+        if args.agreement:
+            agreement(args.agreement, args.seed)
+        else:
+            latency(args.instances, args.seed)
+
+
+if __name__ == "__main__":
+    main()
