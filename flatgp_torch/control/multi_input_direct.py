@@ -41,12 +41,11 @@ _CLARABEL_STATUS = {"Solved": STATUS_OPTIMAL, "AlmostSolved": STATUS_INACCURATE}
 
 
 def _csc_pattern(mask: NDArray[np.bool_]) -> tuple[sparse.csc_matrix, NDArray[np.intp]]:
-    """A CSC matrix of pattern ``mask`` (ones) and the flat column-major indices of its entries."""
-    order = np.flatnonzero(mask.T)
-    rows, cols = np.divmod(order, mask.shape[0])[::-1]
-    matrix = sparse.csc_matrix((np.ones(len(order)), (rows, cols)), shape=mask.shape)
+    """A CSC matrix of pattern ``mask`` and, in CSC order, the flat (row-major) indices of its entries."""
+    cols, rows = np.nonzero(mask.T)  # column-major: the order of CSC data
+    matrix = sparse.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=mask.shape)
     matrix.sort_indices()
-    return matrix, order
+    return matrix, rows * mask.shape[1] + cols
 
 
 def _fallback_status(status: Any) -> str:
@@ -70,6 +69,7 @@ class DirectFilterProblem:
         bounds = len(self._lower_index) + len(self._upper_index)
         size = m + 2 * rows
         slack = np.arange(m, m + rows)
+        self._slack_diagonal = (slack, slack)
         epigraph = slack + rows
         self._p_dense = np.zeros((size, size))
         p_mask = np.zeros((size, size), dtype=bool)
@@ -103,7 +103,7 @@ class DirectFilterProblem:
         m, rows = self._m, self._rows
         linear, factor = solver_rows(data)
         self._p_dense[:m, :m] = 2.0 * data.hessian
-        self._p_dense[np.arange(m, m + rows), np.arange(m, m + rows)] = 2.0 * data.weights
+        self._p_dense[self._slack_diagonal] = 2.0 * data.weights
         self._a_dense[:rows, :m] = linear[:, 1:]
         self._a_dense[self._factor_rows, :m] = -factor[:, :, 1:].reshape(-1, m)
         self._q[:m] = data.gradient
@@ -116,8 +116,8 @@ class DirectFilterProblem:
     def _solver(self, settings: dict[str, Any]) -> clarabel.DefaultSolver:
         key = tuple(sorted(settings.items()))
         solver = self._solvers.get(key)
-        p_data = self._p_dense.ravel(order="F")[self._p_order]
-        a_data = self._a_dense.ravel(order="F")[self._a_order]
+        p_data = self._p_dense.ravel()[self._p_order]
+        a_data = self._a_dense.ravel()[self._a_order]
         if solver is not None:
             solver.update(P=p_data, q=self._q, A=a_data, b=self._b)
             return solver
@@ -145,7 +145,7 @@ class DirectFilterProblem:
         self._fill(data, u_min, u_max)
         try:
             solution = self._solver(settings).solve()
-        except Exception:  # a Rust panic or a rejected update must not stop the control loop
+        except Exception:  # e.g. a rejected data update: it must not stop the control loop
             return None, FALLBACK_SOLVER_ERROR
         label = _CLARABEL_STATUS.get(str(solution.status))
         if label is None:

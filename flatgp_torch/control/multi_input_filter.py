@@ -250,7 +250,9 @@ def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> F
     r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`)."""
     try:
         u = np.linalg.solve(data.hessian, -0.5 * data.gradient)
-    except np.linalg.LinAlgError:  # exactly singular: the minimiser is not unique, let the solver pick
+    except (
+        np.linalg.LinAlgError
+    ):  # exactly singular: the minimiser is not unique, let the solver pick
         return None
     inside = bool(np.all((u >= u_min) & (u <= u_max)) and np.isfinite(u).all())
     return u if inside and bool(np.all(row_excess(data, u) <= 0.0)) else None

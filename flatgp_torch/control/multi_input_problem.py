@@ -72,8 +72,16 @@ class FilterData:
 
 
 def _psd_factor(sigma: FloatArray) -> FloatArray:
-    r""":math:`R_i` with :math:`R_i^\top R_i` the PSD projection of the symmetrised :math:`\Sigma_i`."""
-    eigenvalues, eigenvectors = np.linalg.eigh(0.5 * (sigma + np.swapaxes(sigma, -1, -2)))
+    r""":math:`R_i` with :math:`R_i^\top R_i` the PSD projection of the symmetrised :math:`\Sigma_i`.
+
+    The Cholesky factor when every :math:`\Sigma_i` is positive definite (the usual case, and
+    cheaper), otherwise the eigen-factor :math:`\mathrm{diag}(\sqrt{\max(\lambda, 0)}) V^\top`.
+    """
+    symmetric = 0.5 * (sigma + np.swapaxes(sigma, -1, -2))
+    try:
+        return np.swapaxes(np.linalg.cholesky(symmetric), -1, -2)
+    except np.linalg.LinAlgError:
+        eigenvalues, eigenvectors = np.linalg.eigh(symmetric)
     return np.sqrt(np.maximum(eigenvalues, 0.0))[..., :, None] * np.swapaxes(eigenvectors, -1, -2)
 
 
@@ -111,7 +119,10 @@ def filter_data(
         weights = np.concatenate([weights, chance.slack_weights])
     stacked = (scale[:, :, None, None] * root[None]).reshape(len(g), p * width, width)
     factor = np.linalg.qr(stacked, mode="r")
-    coupled = np.any(linear[:, 1:] != 0.0, axis=1) | np.any(factor[:, :, 1:] != 0.0, axis=(1, 2))
+    rows = len(g)
+    coupled = np.concatenate([linear[:, 1:], factor[:, :, 1:].reshape(rows, -1)], axis=1).any(
+        axis=1
+    )
     return FilterData(
         cost_factor, gram[1:, 1:], 2.0 * gram[1:, 0], linear, factor, weights, coupled
     )
