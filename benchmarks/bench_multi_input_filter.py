@@ -105,10 +105,23 @@ def latency(instances: int, seed: int) -> None:
             print(f"{'':<10} {'':>2} cvxpy/direct median ratio {ratio:.1f}x")
 
 
+def _print_agreement(
+    title: str, rows: dict[tuple[str, str], list[tuple[float, float, bool]]]
+) -> None:
+    print(title)
+    header = ("family", "path", "n", "fallbacks", "max gap", "min gap", "KKT med", "KKT max")
+    print("{:<11} {:<9} {:>5} {:>9} {:>10} {:>10} {:>10} {:>10}".format(*header))
+    for (family, method), entries in rows.items():
+        gaps, residuals, fallbacks = (np.array(x) for x in zip(*entries, strict=True))
+        print(
+            f"{family:<11} {method:<9} {len(gaps):>5} {int(fallbacks.sum()):>9} {gaps.max():>10.2e} "
+            f"{gaps.min():>10.2e} {np.median(residuals):>10.2e} {residuals.max():>10.2e}"
+        )
+
+
 def agreement(instances: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    stats = {m: {"n": 0, "fallbacks": 0, "gap": -np.inf, "best": np.inf, "kkt": 0.0}
-             for m in MULTI_INPUT_METHODS}  # fmt: skip
+    rows: dict[tuple[str, str], list[tuple[float, float, bool]]] = {}
     for family in FAMILIES:
         for _ in range(instances):
             instance = random_instance(rng, family)
@@ -120,26 +133,11 @@ def agreement(instances: int, seed: int) -> None:
                 )  # fmt: skip
                 value = objective(instance, solution.u)
                 gap = (value - reference) / (1.0 + abs(reference))
-                entry = stats[method]
-                entry["n"] += 1
-                entry["fallbacks"] += solution.fallback
-                entry["gap"] = max(entry["gap"], gap)
-                entry["best"] = min(entry["best"], gap)
                 residual = kkt_residual(instance, solution.u) / (1.0 + abs(value))
-                entry["kkt"] = max(entry["kkt"], residual)
-    print(
-        f"p = m = 2, {len(FAMILIES)} families x {instances} instances, vs scipy L-BFGS-B (9 starts)"
-    )
-    print(
-        f"{'path':<9} {'instances':>9} {'fallbacks':>9} {'max gap':>10} {'min gap':>10} {'max KKT':>10}"
-    )
-    for method, entry in stats.items():
-        print(
-            f"{method:<9} {entry['n']:>9} {entry['fallbacks']:>9} {entry['gap']:>10.2e} "
-            f"{entry['best']:>10.2e} {entry['kkt']:>10.2e}"
-        )
-    worst = {m: -np.inf for m in MULTI_INPUT_METHODS}
-    count = 0
+                rows.setdefault((family, method), []).append((gap, residual, solution.fallback))
+    _print_agreement("p = m = 2 vs scipy L-BFGS-B (9 starts); gap = (J - J_scipy) / (1 + |J_scipy|), "
+                     "KKT = |projected gradient| / (1 + |J|)", rows)  # fmt: skip
+    rows = {}
     for family in FAMILIES[:5]:
         for _ in range(instances):
             instance = random_instance(rng, family, p=1, m=1)
@@ -150,15 +148,15 @@ def agreement(instances: int, seed: int) -> None:
                 method="exact",
             )  # fmt: skip
             exact = objective(instance, np.array([scalar.u]))
-            count += 1
             for method in MULTI_INPUT_METHODS:
                 ours = solve_multi_input_filter(
                     instance.c[0], instance.sigma[0], **instance.kwargs(), **bounds, method=method
                 )
-                gap = (objective(instance, ours.u) - exact) / (1.0 + abs(exact))
-                worst[method] = max(worst[method], gap)
-    print(f"p = m = 1, {count} instances vs solve_filter(method='exact'): max gap "
-          + ", ".join(f"{m} {g:.2e}" for m, g in worst.items()))  # fmt: skip
+                value = objective(instance, ours.u)
+                gap = (value - exact) / (1.0 + abs(exact))
+                residual = kkt_residual(instance, ours.u) / (1.0 + abs(value))
+                rows.setdefault((family, method), []).append((gap, residual, ours.fallback))
+    _print_agreement("p = m = 1 vs solve_filter(method='exact')", rows)
 
 
 def main() -> None:

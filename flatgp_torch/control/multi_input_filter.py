@@ -96,7 +96,12 @@ class MultiInputSolution(FilterSolution):
 def _bounds(value: ArrayLike | None, m: int, infinity: float, name: str) -> FloatArray:
     if value is None:
         return np.full(m, infinity)
-    bound = np.broadcast_to(np.asarray(value, dtype=np.float64), (m,)).copy()
+    try:
+        bound = np.broadcast_to(np.asarray(value, dtype=np.float64), (m,)).copy()
+    except ValueError as error:
+        raise ValueError(
+            f"{name} must be a number or have m = {m} entries, got {value!r}"
+        ) from error
     if np.isnan(bound).any() or (bound == -infinity).any():
         raise ValueError(f"{name} must be numbers below {infinity} (or None), got {value!r}")
     return bound
@@ -171,7 +176,9 @@ class MultiInputFilter:
         p, width = self.p, self.m + 1
         c = np.asarray(c, dtype=np.float64)
         sigma = np.asarray(sigma, dtype=np.float64)
-        if c.size != p * width or sigma.size != p * width * width:  # (m+1,) is accepted for p = 1
+        single = (width,), (width, width)  # p = 1 may drop the output axis, as the scalar filter
+        shapes = (c.shape, sigma.shape)
+        if shapes != ((p, width), (p, width, width)) and not (p == 1 and shapes == single):
             raise ValueError(
                 f"expected c {(p, width)} and Sigma {(p, width, width)}, got {c.shape} and {sigma.shape}"
             )

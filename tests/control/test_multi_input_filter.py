@@ -154,6 +154,10 @@ def test_malformed_shapes_raise() -> None:
     solver = MultiInputFilter(2, 2)
     with pytest.raises(ValueError, match="expected c"):
         solver.solve(instance.c[:, :2], instance.sigma, **instance.kwargs())
+    with pytest.raises(ValueError, match="expected c"):  # transposed: refused, not reinterpreted
+        solver.solve(instance.c.T, instance.sigma, **instance.kwargs())
+    with pytest.raises(ValueError, match="u_max must be a number or have m = 2"):
+        MultiInputFilter(2, 2, u_max=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="w must have p = 2"):
         solver.solve(instance.c, instance.sigma, **{**instance.kwargs(), "w": [1.0]})
 
