@@ -252,3 +252,27 @@ def test_chance_constraint_dimension_mismatch_names_the_constraint() -> None:
     a_d, b_d = discretised_integrator_chains((2, 2), 0.01)
     with pytest.raises(ValueError, match="chance constraint 0: a has length 3"):
         FlatStateChanceConstraints(a_d, b_d, (ChanceConstraint(a=(1.0, 0, 0), b=0.0, epsilon=0.1),))
+
+
+@pytest.mark.parametrize("method", MULTI_INPUT_METHODS)
+def test_a_raising_solver_is_retried_then_falls_back(method: str, monkeypatch) -> None:
+    import cvxpy as cp
+
+    instance = random_instance(np.random.default_rng(6), "active")
+    solver = MultiInputFilter(
+        2, 2, u_min=instance.u_min, u_max=instance.u_max, method=method, max_iter=200
+    )
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(kwargs)
+        raise cp.SolverError("injected") if method == "clarabel" else RuntimeError("injected")
+
+    if method == "clarabel":
+        monkeypatch.setattr(solver._problem.problem, "solve", failing)
+    else:
+        monkeypatch.setattr(solver._problem, "_solver", failing)
+    solution = solver.solve(instance.c, instance.sigma, **instance.kwargs())
+    assert solution.status == "fallback:solver_error"
+    assert len(calls) == 2  # the given settings, then the retry without equilibration
+    assert np.all(solution.u >= instance.u_min) and np.all(solution.u <= instance.u_max)
