@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flatgp_torch.control.multi_input_problem import FilterData, solver_rows
+from flatgp_torch.control.multi_input_problem import FilterData, FilterStructure, solver_rows
 from flatgp_torch.control.socp import (
     FALLBACK_NONFINITE_SOLUTION,
     FALLBACK_SOLVER_ERROR,
@@ -30,10 +30,8 @@ from flatgp_torch.control.socp import (
     STATUS_OPTIMAL,
 )
 
-__all__ = ["CvxpyFilterProblem", "FilterStructure"]
+__all__ = ["CvxpyFilterProblem"]
 
-FilterStructure = tuple[int, int, int, tuple[bool, ...], tuple[bool, ...]]
-"""``(p, m, rows, lower_finite, upper_finite)``: what fixes the shape of the problem."""
 _CVXPY_INACCURATE_WARNING = "Solution may be inaccurate"
 
 

@@ -25,8 +25,7 @@ import numpy as np
 import scipy.sparse as sparse
 from numpy.typing import NDArray
 
-from flatgp_torch.control.multi_input_cvxpy import FilterStructure
-from flatgp_torch.control.multi_input_problem import FilterData, solver_rows
+from flatgp_torch.control.multi_input_problem import FilterData, FilterStructure, solver_rows
 from flatgp_torch.control.socp import (
     FALLBACK_NONFINITE_SOLUTION,
     FALLBACK_SOLVER_ERROR,
@@ -54,7 +53,7 @@ def _fallback_status(status: Any) -> str:
 
 
 class DirectFilterProblem:
-    r"""The persistent Clarabel problem of one :data:`~flatgp_torch.control.multi_input_cvxpy.FilterStructure`.
+    r"""The persistent Clarabel problem of one :data:`~flatgp_torch.control.multi_input_problem.FilterStructure`.
 
     A solver is built lazily for each distinct settings mapping (at most two: the given settings
     and the retry without equilibration) and reused with data updates.

@@ -52,10 +52,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
-from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem, FilterStructure
+from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem
 from flatgp_torch.control.multi_input_direct import DirectFilterProblem
 from flatgp_torch.control.multi_input_problem import (
     FilterData,
+    FilterStructure,
     fallback_input,
     filter_data,
     row_excess,

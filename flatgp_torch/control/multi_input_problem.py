@@ -38,6 +38,7 @@ from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
 
 __all__ = [
     "FilterData",
+    "FilterStructure",
     "fallback_input",
     "filter_data",
     "objective",
@@ -46,6 +47,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+FilterStructure = tuple[int, int, int, tuple[bool, ...], tuple[bool, ...]]
+"""``(p, m, rows, lower_finite, upper_finite)``: what fixes the shape of a solver's problem."""
 
 
 @dataclass(frozen=True)
