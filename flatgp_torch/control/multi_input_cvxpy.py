@@ -85,9 +85,9 @@ class CvxpyFilterProblem:
 
         Returns ``(u, "optimal" | "optimal_inaccurate")`` or ``(None, fallback status)``.
         """
-        linear, factor = solver_rows(data)
+        linear, factor, weights = solver_rows(data)
         self._cost.value = data.cost_factor
-        self._weights.value = data.weights
+        self._weights.value = weights
         self._linear.value = linear
         for parameter, value in zip(self._factors, factor, strict=True):
             parameter.value = value

@@ -100,9 +100,9 @@ class DirectFilterProblem:
 
     def _fill(self, data: FilterData, u_min: FloatArray, u_max: FloatArray) -> None:
         m, rows = self._m, self._rows
-        linear, factor = solver_rows(data)
+        linear, factor, weights = solver_rows(data)
         self._p_dense[:m, :m] = 2.0 * data.hessian
-        self._p_dense[self._slack_diagonal] = 2.0 * data.weights
+        self._p_dense[self._slack_diagonal] = 2.0 * weights
         self._a_dense[:rows, :m] = linear[:, 1:]
         self._a_dense[self._factor_rows, :m] = -factor[:, :, 1:].reshape(-1, m)
         self._q[:m] = data.gradient

@@ -131,23 +131,33 @@ def filter_data(
     )
 
 
-def solver_rows(data: FilterData) -> tuple[FloatArray, FloatArray]:
-    r"""``(linear, factor)`` with every row that does not involve :math:`u` made harmless.
+def solver_rows(data: FilterData) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""``(linear, factor, weights)`` of the rows as the conic solvers see them.
 
-    Such a row's slack is fixed by the data, :math:`\max(e_r, 0)`, whatever the input; for the
-    conic solvers it is replaced by :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (always met
-    with :math:`d_r = 0`, a unique and non-degenerate cone), because an all-zero cone was seen to
-    stall Clarabel (DESIGN §3). The returned slacks are always those of :func:`row_excess`.
+    Each row is divided by the size of its dependence on :math:`u`,
+    :math:`s_r = \lVert [\kappa_{r,u}, L_{r,u}] \rVert_F`, and its slack weight multiplied by
+    :math:`s_r^2`: the same problem in the slack :math:`d_r / s_r`, but with cones of unit scale
+    (a row scaled by :math:`10^{-5}` was seen to stall Clarabel). A row that does not involve
+    :math:`u` (:math:`s_r = 0`) has its slack fixed by the data, :math:`\max(e_r, 0)`, whatever the
+    input; it is replaced by :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (met with
+    :math:`d_r = 0`, a non-degenerate cone), because an all-zero cone was seen to stall Clarabel
+    too (DESIGN §3). The slacks returned to the caller are always those of :func:`row_excess`.
     """
-    if data.coupled.all():
-        return data.linear, data.factor
-    linear, factor = data.linear.copy(), data.factor.copy()
+    rows = len(data.weights)
+    dependence = np.concatenate(
+        [data.linear[:, 1:], data.factor[:, :, 1:].reshape(rows, -1)], axis=1
+    )
+    scale = np.linalg.norm(dependence, axis=1)
     decoupled = ~data.coupled
-    linear[decoupled] = 0.0
-    linear[decoupled, 0] = -1.0
-    factor[decoupled] = 0.0
-    factor[decoupled, 0, 0] = 1.0
-    return linear, factor
+    scale[decoupled] = 1.0
+    linear = data.linear / scale[:, None]
+    factor = data.factor / scale[:, None, None]
+    if decoupled.any():
+        linear[decoupled] = 0.0
+        linear[decoupled, 0] = -1.0
+        factor[decoupled] = 0.0
+        factor[decoupled, 0, 0] = 1.0
+    return linear, factor, data.weights * scale * scale
 
 
 def row_excess(data: FilterData, u: FloatArray) -> FloatArray:

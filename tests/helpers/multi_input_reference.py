@@ -142,8 +142,14 @@ def reference_minimum(
     return best_value, best_u
 
 
-def kkt_residual(instance: Instance, u: np.ndarray, step: float = 1e-6) -> float:
-    """Projected-gradient norm of J at ``u`` (central differences; bound-blocked components dropped)."""
+def kkt_residual(
+    instance: Instance, u: np.ndarray, step: float = 1e-6, at_bound: float = 1e-7
+) -> float:
+    """Projected-gradient norm of J at ``u`` (central differences; bound-blocked components dropped).
+
+    A component within ``at_bound * (1 + |bound|)`` of a bound counts as on it (solvers meet bounds
+    to a tolerance). Not meaningful at a kink of sqrt(var) (singular Sigma).
+    """
     gradient = np.zeros_like(u)
     for k in range(len(u)):
         delta = np.zeros_like(u)
@@ -151,8 +157,8 @@ def kkt_residual(instance: Instance, u: np.ndarray, step: float = 1e-6) -> float
         gradient[k] = (objective(instance, u + delta) - objective(instance, u - delta)) / (
             2 * delta[k]
         )
-    at_low = u <= instance.u_min
-    at_high = u >= instance.u_max
+    at_low = u <= instance.u_min + at_bound * (1 + np.abs(instance.u_min))
+    at_high = u >= instance.u_max - at_bound * (1 + np.abs(instance.u_max))
     projected = np.where(at_low, np.minimum(gradient, 0.0), gradient)
     projected = np.where(at_high, np.maximum(projected, 0.0), projected)
     projected = np.where(at_low & at_high, 0.0, projected)
