@@ -83,9 +83,9 @@ class DirectFilterProblem:
         a_dense[
             rows + len(self._upper_index) + np.arange(len(self._lower_index)), self._lower_index
         ] = -1.0
-        self._norm_rows = cones_start + cone_size * np.arange(rows)
-        a_dense[self._norm_rows, epigraph] = -1.0
-        self._factor_rows = (self._norm_rows[:, None] + 1 + np.arange(cone_size - 1)).ravel()
+        norm_rows = cones_start + cone_size * np.arange(rows)
+        a_dense[norm_rows, epigraph] = -1.0
+        self._factor_rows = (norm_rows[:, None] + 1 + np.arange(cone_size - 1)).ravel()
         a_mask = a_dense != 0.0
         a_mask[:rows, :m] = True
         a_mask[self._factor_rows, :m] = True
