@@ -157,8 +157,9 @@ def kkt_residual(
         gradient[k] = (objective(instance, u + delta) - objective(instance, u - delta)) / (
             2 * delta[k]
         )
-    at_low = u <= instance.u_min + at_bound * (1 + np.abs(instance.u_min))
-    at_high = u >= instance.u_max - at_bound * (1 + np.abs(instance.u_max))
+    lower, upper = (np.where(np.isfinite(b), b, 0.0) for b in (instance.u_min, instance.u_max))
+    at_low = np.isfinite(instance.u_min) & (u <= lower + at_bound * (1 + np.abs(lower)))
+    at_high = np.isfinite(instance.u_max) & (u >= upper - at_bound * (1 + np.abs(upper)))
     projected = np.where(at_low, np.minimum(gradient, 0.0), gradient)
     projected = np.where(at_high, np.maximum(projected, 0.0), projected)
     projected = np.where(at_low & at_high, 0.0, projected)
