@@ -7,9 +7,11 @@ Run: ``python benchmarks/bench_multi_input_filter.py`` (``--instances 2000``), a
 constraint active on some, inactive on others) and of the ``active`` family (a desired flat input
 far from the nominal one: the CLF constraint binds, the exact shortcut never applies), each with
 0 and with 2 flat-state chance constraints. For every instance both paths solve it in turn
-(interleaved, so that a change of load hits them alike), BLAS pinned to one thread; the time is
-``MultiInputSolution.solve_time_s`` (the whole decision: validation, data reduction, solve,
-slacks). Printed: median and 99th percentile per path and the ratio of the medians.
+(interleaved, so that a change of load hits them alike; cvxpy's 1-2 ms of Python then evicts
+the caches the fast path would keep), then the fast path alone solves the same instances again
+(``direct alone``, as a control loop running one controller sees it); BLAS pinned to one thread.
+The time is ``MultiInputSolution.solve_time_s`` (the whole decision: validation, data reduction,
+solve, slacks). Printed: median and 99th percentile per row and the ratios of the medians.
 
 **Agreement** (``--agreement N``): ``N`` random instances of every family of
 ``tests/helpers/multi_input_reference.py`` (degenerate ones included), solved by both paths and by
@@ -71,38 +73,45 @@ def with_chance(instance: Instance, rng: np.random.Generator) -> Instance:
     return instance
 
 
+def _row(family: str, num_chance: int, path: str, times: list[float], fallbacks: int) -> float:
+    median = float(np.median(times))
+    p99 = float(np.percentile(times, 99))
+    print(f"{family:<10} {num_chance:>2} {path:<16} {median:>8.1f} {p99:>8.1f} {fallbacks:>9}")
+    return median
+
+
 def latency(instances: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     print(f"load average {os.getloadavg()[0]:.2f}; {instances} instances per row; times in us")
-    print(f"{'family':<10} {'J':>2} {'path':<9} {'median':>8} {'p99':>8} {'fallbacks':>9}")
+    print(f"{'family':<10} {'J':>2} {'path':<16} {'median':>8} {'p99':>8} {'fallbacks':>9}")
     for family in ("generic", "active"):
         for num_chance in (0, 2):
-            times = {method: [] for method in MULTI_INPUT_METHODS}
-            fallbacks = dict.fromkeys(MULTI_INPUT_METHODS, 0)
+            problems = []
             for _ in range(instances):
                 instance = random_instance(rng, family)
-                if num_chance:
-                    instance = with_chance(instance, rng)
-                for method in MULTI_INPUT_METHODS:
-                    solver = MultiInputFilter(
-                        2, 2, u_min=instance.u_min, u_max=instance.u_max,
-                        chance=chance_of(instance), method=method,
-                    )  # fmt: skip
-                    solution = solver.solve(
-                        instance.c, instance.sigma, **instance.kwargs(), z=instance.z
-                    )
-                    times[method].append(solution.solve_time_s * 1e6)
-                    fallbacks[method] += solution.fallback
-            medians = {}
-            for method in MULTI_INPUT_METHODS:
-                medians[method] = float(np.median(times[method]))
-                p99 = float(np.percentile(times[method], 99))
-                print(
-                    f"{family:<10} {num_chance:>2} {method:<9} {medians[method]:>8.1f} "
-                    f"{p99:>8.1f} {fallbacks[method]:>9}"
-                )
-            ratio = medians["clarabel"] / medians["direct"]
-            print(f"{'':<10} {'':>2} cvxpy/direct median ratio {ratio:.1f}x")
+                problems.append(with_chance(instance, rng) if num_chance else instance)
+            times = {method: [] for method in (*MULTI_INPUT_METHODS, "direct alone")}
+            fallbacks = dict.fromkeys(times, 0)
+            passes = [(m, m) for m in MULTI_INPUT_METHODS], [("direct", "direct alone")]
+            for interleaved in passes:  # both paths in turn, then the fast path on its own
+                for instance in problems:
+                    for method, label in interleaved:
+                        solver = MultiInputFilter(
+                            2, 2, u_min=instance.u_min, u_max=instance.u_max,
+                            chance=chance_of(instance), method=method,
+                        )  # fmt: skip
+                        solution = solver.solve(
+                            instance.c, instance.sigma, **instance.kwargs(), z=instance.z
+                        )
+                        times[label].append(solution.solve_time_s * 1e6)
+                        fallbacks[label] += solution.fallback
+            medians = {label: _row(family, num_chance, label, times[label], fallbacks[label])
+                       for label in times}  # fmt: skip
+            print(
+                f"{'':<13} cvxpy / direct medians: interleaved "
+                f"{medians['clarabel'] / medians['direct']:.1f}x, "
+                f"vs direct alone {medians['clarabel'] / medians['direct alone']:.1f}x"
+            )
 
 
 def _print_agreement(
