@@ -218,9 +218,11 @@ class MultiInputFilter:
             and all(np.isfinite(x).all() for x in (c, sigma, v_des, v_nom, w, *state))
         ):
             u = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
-            slacks = np.full(1 + (len(self.chance) if self.chance is not None else 0), math.nan)
-            return MultiInputSolution(u, math.nan, FALLBACK_NONFINITE_INPUT,
-                                      time.perf_counter() - start, chance_slacks=slacks[1:])  # fmt: skip
+            chance_slacks = np.full(len(self.chance) if self.chance is not None else 0, math.nan)
+            elapsed = time.perf_counter() - start
+            return MultiInputSolution(
+                u, math.nan, FALLBACK_NONFINITE_INPUT, elapsed, chance_slacks=chance_slacks
+            )
         data = filter_data(
             c, sigma, v_des=v_des, v_nom=v_nom, w=w, h=h, beta_half=self.beta_half,
             rho=self.rho, chance=self.chance, z=state[0] if state else None,

@@ -137,10 +137,11 @@ def solver_rows(data: FilterData) -> tuple[FloatArray, FloatArray, FloatArray]:
     Each row is divided by the size of its dependence on :math:`u`,
     :math:`s_r = \lVert [\kappa_{r,u}, L_{r,u}] \rVert_F`, and its slack weight multiplied by
     :math:`s_r^2`: the same problem in the slack :math:`d_r / s_r`, but with cones of unit scale
-    (unscaled, a CLF row with a tiny :math:`w` was seen to stop Clarabel at its iteration limit). A row that does not involve
-    :math:`u` (:math:`s_r = 0`) has its slack fixed by the data, :math:`\max(e_r, 0)`, whatever the
-    input; it is replaced by :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (met with
-    :math:`d_r = 0`, a non-degenerate cone), because an all-zero cone was seen to stall Clarabel
+    (unscaled, a CLF row with a tiny :math:`w` was seen to stop Clarabel at its iteration
+    limit). A row that does not involve :math:`u` (:math:`s_r = 0`) has its slack fixed by the
+    data, :math:`\max(e_r, 0)`, whatever the input; it is replaced by
+    :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (met with :math:`d_r = 0`, a non-degenerate
+    cone), because an all-zero cone was seen to stall Clarabel
     too (DESIGN §3). The slacks returned to the caller are always those of :func:`row_excess`.
     """
     rows = len(data.weights)
