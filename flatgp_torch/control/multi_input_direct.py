@@ -85,13 +85,16 @@ class DirectFilterProblem:
         ] = -1.0
         norm_rows = cones_start + cone_size * np.arange(rows)
         a_dense[norm_rows, epigraph] = -1.0
-        self._factor_rows = (norm_rows[:, None] + 1 + np.arange(cone_size - 1)).ravel()
+        factor_rows = (norm_rows[:, None] + 1 + np.arange(cone_size - 1)).ravel()
         a_mask = a_dense != 0.0
         a_mask[:rows, :m] = True
-        a_mask[self._factor_rows, :m] = True
+        a_mask[factor_rows, :m] = True
         self._a_dense = a_dense
         self._a_matrix, self._a_order = _csc_pattern(a_mask)
         self._b = np.zeros(a_dense.shape[0])
+        # views of the cone rows, one (cone_size, ...) block per row: basic slicing per step
+        self._a_cones = a_dense[cones_start:].reshape(rows, cone_size, size)
+        self._b_cones = self._b[cones_start:].reshape(rows, cone_size)
         self._q = np.zeros(size)
         self._cones = [clarabel.NonnegativeConeT(cones_start)] + [
             clarabel.SecondOrderConeT(cone_size) for _ in range(rows)
@@ -104,13 +107,13 @@ class DirectFilterProblem:
         self._p_dense[:m, :m] = 2.0 * data.hessian
         self._p_dense[self._slack_diagonal] = 2.0 * weights
         self._a_dense[:rows, :m] = linear[:, 1:]
-        self._a_dense[self._factor_rows, :m] = -factor[:, :, 1:].reshape(-1, m)
+        np.negative(factor[:, :, 1:], out=self._a_cones[:, 1:, :m])
         self._q[:m] = data.gradient
         self._b[:rows] = -linear[:, 0]
         upper = len(self._upper_index)
         self._b[rows : rows + upper] = u_max[self._upper_index]
         self._b[rows + upper : rows + upper + len(self._lower_index)] = -u_min[self._lower_index]
-        self._b[self._factor_rows] = factor[:, :, 0].ravel()
+        self._b_cones[:, 1:] = factor[:, :, 0]
 
     def _solver(self, settings: dict[str, Any]) -> clarabel.DefaultSolver:
         key = tuple(sorted(settings.items()))
