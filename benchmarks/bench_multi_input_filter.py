@@ -11,7 +11,9 @@ far from the nominal one: the CLF constraint binds, the exact shortcut never app
 the caches the fast path would keep), then the fast path alone solves the same instances again
 (``direct alone``, as a control loop running one controller sees it); BLAS pinned to one thread.
 The time is ``MultiInputSolution.solve_time_s`` (the whole decision: validation, data reduction,
-solve, slacks). Printed: median and 99th percentile per row and the ratios of the medians.
+solve, slacks). Printed: median and 99th percentile per row and the ratios of the medians, and
+as a yardstick of the machine's speed in the same run, today's scalar ``ExactFilter.solve``
+(p = m = 1, bounded; ``reference`` row).
 
 **Agreement** (``--agreement N``): ``N`` random instances of every family of
 ``tests/helpers/multi_input_reference.py`` (degenerate ones included), solved by both paths and by
@@ -43,7 +45,7 @@ from flatgp_torch.control.multi_input_filter import (
     MultiInputFilter,
     solve_multi_input_filter,
 )
-from flatgp_torch.control.socp import solve_filter
+from flatgp_torch.control.socp import ExactFilter, solve_filter
 from tests.helpers.multi_input_reference import (
     FAMILIES,
     Instance,
@@ -80,6 +82,20 @@ def _row(family: str, num_chance: int, path: str, times: list[float], fallbacks:
     return median
 
 
+def _scalar_reference(instances: int, rng: np.random.Generator) -> None:
+    """The machine's speed in this run: today's scalar exact filter, p = m = 1, bounded."""
+    times = []
+    for _ in range(instances):
+        instance = random_instance(rng, "generic", p=1, m=1)
+        solver = ExactFilter(u_min=float(instance.u_min[0]), u_max=float(instance.u_max[0]))
+        solution = solver.solve(
+            instance.c[0], instance.sigma[0], v_des=float(instance.v_des[0]),
+            v_nom=float(instance.v_nom[0]), w=float(instance.w[0]), h=instance.h,
+        )  # fmt: skip
+        times.append(solution.solve_time_s * 1e6)
+    _row("reference", 0, "scalar exact", times, 0)
+
+
 def latency(instances: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     print(f"load average {os.getloadavg()[0]:.2f}; {instances} instances per row; times in us")
@@ -107,6 +123,8 @@ def latency(instances: int, seed: int) -> None:
                         fallbacks[label] += solution.fallback
             medians = {label: _row(family, num_chance, label, times[label], fallbacks[label])
                        for label in times}  # fmt: skip
+            if family == "generic" and not num_chance:
+                _scalar_reference(instances, rng)
             print(
                 f"{'':<13} cvxpy / direct medians: interleaved "
                 f"{medians['clarabel'] / medians['direct']:.1f}x, "
