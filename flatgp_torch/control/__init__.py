@@ -12,6 +12,11 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from flatgp_torch.control.affine_form import AffineForm, SingleInputForm
+    from flatgp_torch.control.chance_constraints import (
+        ChanceConstraint,
+        FlatStateChanceConstraints,
+        discretised_integrator_chains,
+    )
     from flatgp_torch.control.clarabel import SocpFilter
     from flatgp_torch.control.clf import ClfDesign, ClfTerms, integrator_chain, lqr_clf
     from flatgp_torch.control.controllers import (
@@ -26,6 +31,11 @@ if TYPE_CHECKING:
     )
     from flatgp_torch.control.exact_filter import ExactFilter
     from flatgp_torch.control.filter_base import FilterSolution
+    from flatgp_torch.control.multi_input_filter import (
+        MultiInputFilter,
+        MultiInputSolution,
+        solve_multi_input_filter,
+    )
     from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
     from flatgp_torch.control.socp import solve_filter, solve_filter_batch
 
@@ -51,12 +61,19 @@ _EXPORTS: dict[str, str] = {
     "RobustLQR": "flatgp_torch.control.controllers",
     "make_controller": "flatgp_torch.control.controllers",
     "CONTROLLERS": "flatgp_torch.control.controllers",
+    "MultiInputFilter": "flatgp_torch.control.multi_input_filter",
+    "MultiInputSolution": "flatgp_torch.control.multi_input_filter",
+    "solve_multi_input_filter": "flatgp_torch.control.multi_input_filter",
+    "ChanceConstraint": "flatgp_torch.control.chance_constraints",
+    "FlatStateChanceConstraints": "flatgp_torch.control.chance_constraints",
+    "discretised_integrator_chains": "flatgp_torch.control.chance_constraints",
 }
 
 __all__ = [
     "CONTROLLERS",
     "FILTER_METHODS",
     "AffineForm",
+    "ChanceConstraint",
     "ClfDesign",
     "ClfTerms",
     "ClosedForm",
@@ -65,16 +82,21 @@ __all__ = [
     "ExactFilter",
     "FilterSettings",
     "FilterSolution",
+    "FlatStateChanceConstraints",
+    "MultiInputFilter",
+    "MultiInputSolution",
     "NominalLQR",
     "RobustLQR",
     "SingleInputForm",
     "SocpController",
     "SocpFilter",
+    "discretised_integrator_chains",
     "integrator_chain",
     "lqr_clf",
     "make_controller",
     "solve_filter",
     "solve_filter_batch",
+    "solve_multi_input_filter",
 ]
 
 

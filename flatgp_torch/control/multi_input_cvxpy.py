@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flatgp_torch.control.multi_input_problem import FilterData, FilterStructure, solver_rows
-from flatgp_torch.control.socp import (
+from flatgp_torch.control.filter_base import (
     FALLBACK_NONFINITE_SOLUTION,
     FALLBACK_SOLVER_ERROR,
     STATUS_INACCURATE,
     STATUS_OPTIMAL,
 )
+from flatgp_torch.control.multi_input_problem import FilterData, FilterStructure, solver_rows
 
 __all__ = ["CvxpyFilterProblem"]
 

@@ -52,6 +52,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
+from flatgp_torch.control.filter_base import (
+    FALLBACK_NO_INPUT_EFFECT,
+    FALLBACK_NONFINITE_INPUT,
+    RETRIED_SUFFIX,
+    STATUS_OPTIMAL,
+    FilterSolution,
+)
 from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem
 from flatgp_torch.control.multi_input_direct import DirectFilterProblem
 from flatgp_torch.control.multi_input_problem import (
@@ -62,13 +69,6 @@ from flatgp_torch.control.multi_input_problem import (
     row_excess,
 )
 from flatgp_torch.control.settings import FilterSettings
-from flatgp_torch.control.socp import (
-    FALLBACK_NO_INPUT_EFFECT,
-    FALLBACK_NONFINITE_INPUT,
-    RETRIED_SUFFIX,
-    STATUS_OPTIMAL,
-    FilterSolution,
-)
 
 __all__ = [
     "MULTI_INPUT_METHODS",

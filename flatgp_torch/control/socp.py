@@ -126,7 +126,17 @@ def solve_filter(
 
     Every call validates the settings; a control loop builds an :class:`ExactFilter` or
     :class:`SocpFilter` once instead.
+
+    Several flat outputs or inputs (``c`` of shape ``(p, m+1)`` with ``p > 1`` or ``m > 1``;
+    ``Sigma`` ``(p, m+1, m+1)``; ``v_des``, ``v_nom``, ``w`` of shape ``(p,)``; ``u_min``,
+    ``u_max`` of shape ``(m,)``) go to
+    :func:`~flatgp_torch.control.multi_input_filter.solve_multi_input_filter` (DESIGN contract of
+    the multi-input filter): ``"exact"`` there is its direct Clarabel path, ``"clarabel"`` the
+    cvxpy problem.
     """
+    if np.ndim(c) != 1 or np.shape(c)[-1] != 2:
+        return _solve_multi_input(c, Sigma, v_des, v_nom, w, h, u_min, u_max, beta_half, rho,
+                                  method, settings)  # fmt: skip
     resolved = filter_settings(
         settings, u_min=u_min, u_max=u_max, beta_half=beta_half, rho=rho, method=method
     )
@@ -134,6 +144,33 @@ def solve_filter(
     if resolved.method == "clarabel":
         return _cached_filter(resolved).solve(c, Sigma, **data)
     return ExactFilter(resolved).solve(c, Sigma, **data)
+
+
+def _solve_multi_input(
+    c: ArrayLike,
+    Sigma: ArrayLike,
+    v_des: ArrayLike,
+    v_nom: ArrayLike,
+    w: ArrayLike,
+    h: float,
+    u_min: ArrayLike | None,
+    u_max: ArrayLike | None,
+    beta_half: float | None,
+    rho: float | None,
+    method: FilterMethod | None,
+    settings: FilterSettings | None,
+) -> FilterSolution:
+    """:func:`solve_filter` for ``p > 1`` outputs or ``m > 1`` inputs (bounds per input)."""
+    from flatgp_torch.control.multi_input_filter import solve_multi_input_filter
+
+    base = settings or FilterSettings()
+    resolved_method = base.method if method is None else method
+    return solve_multi_input_filter(
+        c, Sigma, v_des=v_des, v_nom=v_nom, w=w, h=h, u_min=u_min, u_max=u_max,
+        beta_half=base.beta_half if beta_half is None else beta_half,
+        rho=base.rho if rho is None else rho,
+        method="direct" if resolved_method == "exact" else resolved_method,
+    )  # fmt: skip
 
 
 def solve_filter_batch(

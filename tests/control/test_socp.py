@@ -597,9 +597,10 @@ def test_indefinite_sigma_is_projected_consistently():
 @pytest.mark.parametrize(
     ("change", "match"),
     [
-        ({"c": [1.0, 2.0, 3.0]}, r"one input \(m = 1\)"),
+        # two inputs with a one-input Sigma: the multi-input filter names both shapes
+        ({"c": [1.0, 2.0, 3.0]}, r"expected c \(1, 3\) and Sigma \(1, 3, 3\)"),
         ({"Sigma": np.eye(3)}, r"expected c \(2,\) and Sigma \(2, 2\)"),
-        ({"c": [[1.0, 2.0]]}, r"expected c \(2,\)"),
+        ({"c": [[1.0, 2.0]]}, r"expected c \(1, 2\) and Sigma \(1, 2, 2\)"),
         ({"u_min": 1.0, "u_max": -1.0}, "u_min must be <= u_max"),
         ({"u_min": math.nan}, "not NaN"),
         ({"rho": 0.0}, "rho must be"),
