@@ -27,6 +27,7 @@ by :func:`run_state`, wherever runs are listed or picked.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import datetime as _dt
 import fcntl
@@ -210,9 +211,11 @@ def latest_run(
             reason = state if state != "complete" else f"no {requires}"
             unusable.append((*key, reason))
     if not usable:
+        reasons = collections.Counter(entry[3] for entry in unusable)
+        found = ", ".join(f"{count} {reason}" for reason, count in sorted(reasons.items()))
         raise RunDirectoryError(
             f"no complete {kind} run of config {config_name!r} under {str(parent)!r}"
-            f" or in its {RUN_INDEX} ({len(unusable)} unusable; run train.py first,"
+            f" or in its {RUN_INDEX} ({found or 'none found'}; run train.py first,"
             f" or pass --posterior)"
         )
     best = max(usable)
@@ -263,9 +266,9 @@ class RunDirectory:
             path, lock = cls._claim_fresh(parent, kind)
         else:
             path = Path(out)
-            if path.resolve().parent != parent.resolve():  # first: a refused claim leaves
-                _record_in_index(parent, path)  # only an entry that lookups skip
             lock = cls._claim(path, overwrite=overwrite, inputs=inputs)
+            if path.resolve().parent != parent.resolve():  # after the claim: a refused run
+                _record_in_index(parent, path)  # writes nothing
         manifest = {
             "schema": 1,
             "kind": kind,
@@ -414,9 +417,16 @@ def _check_overwrite(
 ) -> None:
     """Refuse to empty ``path`` unless asked to, it is a run and it holds no input of the run."""
     if not overwrite:
+        manifest = read_manifest(path)
+        holder = (
+            f" (a {manifest.get('status')} {manifest.get('kind')} run, pid {manifest.get('pid')}"
+            f" on {manifest.get('host')})"
+            if manifest
+            else " (another run?)"
+        )
         raise RunDirectoryError(
-            f"output directory {str(path)!r} already holds files"
-            " (another run?); pass --overwrite to replace it"
+            f"output directory {str(path)!r} already holds files{holder};"
+            " pass --overwrite to replace it"
         )
     if read_manifest(path) is None:
         raise RunDirectoryError(

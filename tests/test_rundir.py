@@ -185,6 +185,27 @@ def test_latest_run_finds_a_run_written_elsewhere_through_the_index(tmp_path: Pa
     assert found.resolve() == elsewhere.resolve()
 
 
+def test_a_refused_claim_elsewhere_writes_no_index_entry(tmp_path: Path) -> None:
+    """Bad input writes nothing: a claim of a foreign, non-empty ``--out`` directory that is
+    refused leaves the runs root untouched (no index file, no config directory)."""
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("not a run")
+    with pytest.raises(RunDirectoryError, match="already holds files"):
+        RunDirectory.create(
+            kind="train", config_name="cfg", runs_root=tmp_path / "runs", out=foreign
+        )
+    assert not (tmp_path / "runs").exists()
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+
+def test_a_refused_claim_names_the_run_that_holds_the_directory(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    RunDirectory.create(kind="train", config_name="cfg", runs_root=tmp_path, out=out).finish()
+    with pytest.raises(RunDirectoryError, match=r"a complete train run, pid \d+ on "):
+        RunDirectory.create(kind="train", config_name="cfg", runs_root=tmp_path, out=out)
+
+
 @pytest.mark.parametrize("name", ["/etc", "../outside", "a/b", "..", ""])
 def test_config_names_cannot_escape_the_runs_root(tmp_path: Path, name: str) -> None:
     with pytest.raises(RunDirectoryError, match="plain directory name inside runs_root"):
