@@ -8,7 +8,13 @@ Recorded under ``warnings`` in the training ``summary.json`` and shown first in 
   :math:`\operatorname{erf}(\beta^{1/2}/\sqrt 2) - \text{coverage} >`
   :data:`COVERAGE_SHORTFALL` (the SOCP's chance constraint then does not hold);
 * an evaluation reference frequency :math:`\omega` beyond the controller's bandwidth, the
-  magnitude of the slowest closed-loop pole :math:`\min_i |\lambda_i(A - BK)|` of the LQR.
+  magnitude of the slowest closed-loop pole :math:`\min_i |\lambda_i(A - BK)|` of the LQR;
+* a reference the plant cannot follow: along :math:`t = 0, \Delta t, \dots` the true plant's
+  flat maps give the state :math:`x = \phi(z_{ref})` and the input
+  :math:`u_{ref} = \psi^{-1}(z_{ref}, v_{ref})` that track it exactly; a state that does not
+  map back to :math:`z_{ref}` (the map clipped it, e.g. the quadrotor's
+  :math:`|\sin\theta| > 1`) or a non-finite input means the reference leaves the plant's
+  feasible set, and :math:`u_{ref}` outside an evaluated input bound means the bound must bind.
 """
 
 from __future__ import annotations
@@ -20,18 +26,25 @@ import numpy as np
 
 from flatgp_torch.config import ExperimentConfig
 from flatgp_torch.control.clf import ClfDesign
-from flatgp_torch.pipelines.components import Components
+from flatgp_torch.pipelines.components import Components, reference_from_config
+from flatgp_torch.references import Reference
 from flatgp_torch.report.context import calibrated_coverage
+from flatgp_torch.systems import FlatSystem
 
 __all__ = [
     "COVERAGE_SHORTFALL",
+    "FLAT_MAP_RTOL",
     "closed_loop_bandwidth",
     "evaluation_warnings",
     "posterior_check_warnings",
+    "reference_feasibility_warnings",
 ]
 
 #: Coverage this far (absolute fraction) below the calibrated level is reported.
 COVERAGE_SHORTFALL = 0.2
+#: Relative mismatch of :math:`\phi^{-1}(\phi(z_{ref}))` and :math:`z_{ref}` beyond which the
+#: plant's flat map has left its domain (a clipped or non-finite state).
+FLAT_MAP_RTOL = 1e-9
 
 
 def posterior_check_warnings(
@@ -65,11 +78,57 @@ def evaluation_warnings(
     """The training run's warnings, then every evaluation omega beyond the bandwidth."""
     found = [str(w) for w in training_summary.get("warnings", ()) if isinstance(w, str)]
     bandwidth = closed_loop_bandwidth(components.clf)
-    for index, scenario in enumerate(config.evaluation.scenarios):
+    evaluation = config.evaluation
+    for index, scenario in enumerate(evaluation.scenarios):
         for omega in scenario.omegas:
             if omega > bandwidth:
                 found.append(
                     f"evaluation.scenarios.{index}: omega {omega:g} rad/s is beyond the"
                     f" controller's bandwidth {bandwidth:.3g} rad/s (slowest closed-loop pole)"
                 )
+        for spec in scenario.references():
+            key = f"evaluation.scenarios.{index} (omega {spec.omega:g})"
+            found += reference_feasibility_warnings(
+                key, reference_from_config(spec, key), components.plant,
+                duration=evaluation.duration, dt=evaluation.control_dt,
+                input_bounds=evaluation.input_bounds,
+            )  # fmt: skip
+    return found
+
+
+def reference_feasibility_warnings(
+    key: str,
+    reference: Reference,
+    plant: FlatSystem,
+    *,
+    duration: float,
+    dt: float,
+    input_bounds: tuple[tuple[float, float] | None, ...] = (None,),
+) -> list[str]:
+    """Warnings for a reference that leaves ``plant``'s feasible set or needs an input beyond a
+    bound (see the module docstring); ``key`` names the reference in the message."""
+    t = np.arange(round(duration / dt) + 1) * dt
+    z_ref, v_ref = reference.flat(t, plant.flat_order)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        z_back = plant.state_to_flat(plant.flat_to_state(z_ref))
+        u_ref = np.asarray(plant.inverse(z_ref, v_ref), dtype=np.float64)
+    round_trip = np.all(np.abs(z_back - z_ref) <= FLAT_MAP_RTOL * (1.0 + np.abs(z_ref)), axis=-1)
+    feasible = round_trip & np.isfinite(u_ref)
+    if not np.all(feasible):
+        first = float(t[np.argmin(feasible)])
+        return [
+            f"{key}: the plant cannot follow this reference: no state of the plant has its flat"
+            f" state on {np.mean(~feasible):.1%} of the run (first at t = {first:g} s)"
+        ]
+    found = []
+    peak = float(np.max(np.abs(u_ref)))
+    for bounds in input_bounds:
+        if bounds is None:
+            continue
+        outside = (u_ref < bounds[0]) | (u_ref > bounds[1])
+        if np.any(outside):
+            found.append(
+                f"{key}: tracking it exactly needs u up to {peak:.4g} in magnitude, outside the"
+                f" input bound [{bounds[0]:g}, {bounds[1]:g}] on {np.mean(outside):.1%} of the run"
+            )
     return found

@@ -56,3 +56,57 @@ def test_only_omegas_beyond_the_bandwidth_are_warned_about() -> None:
     assert found[0] == "from training"
     beyond = [w for w in found[1:] if "bandwidth" in w]
     assert len(beyond) == sum(omega > bandwidth for omega in (0.3, 1.5, 20.0))
+
+
+def _quadrotor(drag: float):
+    from flatgp_torch.systems import make_system
+
+    return make_system("quadrotor_1d", {"drag": drag})
+
+
+def test_a_reference_outside_the_plants_feasible_set_is_reported() -> None:
+    """Drag 3 with the paper's training reference t sin t (A = 1): the pitch that tracks it
+    needs sin(theta) = (y'' + gamma y') / T beyond 1, computed here by hand."""
+    from flatgp_torch.pipelines.run_warnings import reference_feasibility_warnings
+    from flatgp_torch.references import make_reference
+
+    reference = make_reference({"kind": "t_sin", "amplitude": 1.0, "omega": 1.0})
+    t = np.arange(501) * 0.01
+    y = reference.derivatives(t, 2)
+    sin_theta = (y[:, 2] + 3.0 * y[:, 1]) / 10.0
+    assert np.max(np.abs(sin_theta)) > 1.0  # the hand computation: infeasible
+    plant = _quadrotor(3.0)
+    found = reference_feasibility_warnings(
+        "training.reference", reference, plant, duration=5.0, dt=0.01
+    )
+    assert len(found) == 1 and "cannot follow" in found[0]
+    # the model's pitch is limited to PITCH_LIMIT (< pi/2): its feasible set ends there
+    share = f"{np.mean(np.abs(sin_theta) > np.sin(plant.PITCH_LIMIT)):.1%}"
+    assert share in found[0]
+    # the paper's plant (drag 0.3) follows it
+    assert not reference_feasibility_warnings(
+        "training.reference", reference, _quadrotor(0.3), duration=5.0, dt=0.01
+    )
+
+
+def test_a_reference_that_needs_more_than_the_input_bound_is_reported() -> None:
+    """u_ref of the 1-D quadrotor: theta + tau theta' with theta = arcsin((y'' + gamma y') / T)."""
+    from flatgp_torch.pipelines.run_warnings import reference_feasibility_warnings
+    from flatgp_torch.references import make_reference
+
+    bound = np.deg2rad(15.0)
+    reference = make_reference({"kind": "t_sin", "amplitude": 0.2, "omega": 0.9})
+    t = np.arange(1001) * 0.01
+    y = reference.derivatives(t, 3)
+    s = (y[:, 2] + 3.0 * y[:, 1]) / 10.0
+    theta = np.arcsin(s)
+    theta_dot = (y[:, 3] + 3.0 * y[:, 2]) / 10.0 / np.sqrt(1.0 - s**2)
+    u_ref = theta + 0.2 * theta_dot
+    outside = np.mean(np.abs(u_ref) > bound)
+    assert outside > 0.05
+    found = reference_feasibility_warnings(
+        "evaluation", reference, _quadrotor(3.0), duration=10.0, dt=0.01,
+        input_bounds=(None, (-bound, bound)),
+    )  # fmt: skip
+    assert len(found) == 1 and f"{outside:.1%}" in found[0]
+    assert f"{np.max(np.abs(u_ref)):.4g}" in found[0]
