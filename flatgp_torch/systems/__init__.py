@@ -15,10 +15,12 @@ from collections.abc import Mapping
 from flatgp_torch.systems.base import FlatSystem
 from flatgp_torch.systems.flexible_joint import FlexibleJoint, FlexibleJointParams
 from flatgp_torch.systems.pendulum import Pendulum, PendulumParams
+from flatgp_torch.systems.planar_quadrotor import PlanarQuadrotor, PlanarQuadrotorParams
 from flatgp_torch.systems.quadrotor_1d import Quadrotor1D, Quadrotor1DParams
+from flatgp_torch.systems.two_link_arm import TwoLinkArm, TwoLinkArmParams
 
 SYSTEMS: dict[str, type[FlatSystem]] = {
-    cls.name: cls for cls in (Quadrotor1D, Pendulum, FlexibleJoint)
+    cls.name: cls for cls in (Quadrotor1D, Pendulum, FlexibleJoint, PlanarQuadrotor, TwoLinkArm)
 }
 VARIANTS = ("true", "nominal")
 
@@ -30,8 +32,12 @@ __all__ = [
     "FlexibleJointParams",
     "Pendulum",
     "PendulumParams",
+    "PlanarQuadrotor",
+    "PlanarQuadrotorParams",
     "Quadrotor1D",
     "Quadrotor1DParams",
+    "TwoLinkArm",
+    "TwoLinkArmParams",
     "make_system",
 ]
 

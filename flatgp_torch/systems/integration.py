@@ -52,14 +52,17 @@ def rk4_step(
 def integrate_hold(
     plant: FlatSystem, x: FloatArray, u: FloatArray, sim_dt: float, substeps: int
 ) -> FloatArray:
-    """``substeps`` RK4 steps of every row of ``x`` (``(B, state_dim)``) under held ``u`` (``(B,)``).
+    """``substeps`` RK4 steps of every row of ``x`` (``(B, state_dim)``) under held ``u`` (``(B,)``,
+    or ``(B, m)`` for a plant with ``m > 1`` inputs).
 
-    One rollout is integrated on Python floats, a batch on its component arrays ``x[:, i]``.
+    One rollout is integrated on Python floats, a batch on its component arrays ``x[:, i]``
+    (and ``u[:, j]``).
     """
+    several = plant.num_inputs > 1
     if x.shape[0] == 1:
-        state, held, xp = x[0].tolist(), float(u[0]), SCALAR_MATH
+        state, held, xp = x[0].tolist(), u[0].tolist() if several else float(u[0]), SCALAR_MATH
     else:
-        state, held, xp = list(x.T), u, np
+        state, held, xp = list(x.T), list(u.T) if several else u, np
     vector_field = partial(plant.vector_field, xp)
     for _ in range(substeps):
         state = rk4_step(vector_field, state, held, sim_dt)

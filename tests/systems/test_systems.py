@@ -14,7 +14,8 @@ from flatgp_torch._array import SCALAR_MATH, SHARED_FUNCTIONS
 from flatgp_torch.systems import SYSTEMS, FlatSystem, Quadrotor1D, make_system
 from flatgp_torch.systems.base import flat_map
 
-NAMES = sorted(SYSTEMS)
+# The single-output, single-input plants; tests/systems/test_multi_input.py covers the others.
+NAMES = sorted(n for n, c in SYSTEMS.items() if c.num_outputs == 1 and c.num_inputs == 1)
 # Open-loop excitation and initial state for each system, kept inside the flat maps' domain.
 EXCITATION = {
     "quadrotor_1d": (lambda t: 0.3 * np.sin(2.0 * t) + 0.1, [0.0, 0.2, 0.1]),
@@ -37,14 +38,20 @@ def system(request: pytest.FixtureRequest) -> FlatSystem:
 
 
 def test_registry_and_paper_parameters() -> None:
-    assert set(SYSTEMS) == {"quadrotor_1d", "pendulum", "flexible_joint"}
-    orders = {name: cls.flat_order for name, cls in SYSTEMS.items()}
-    assert orders == {"quadrotor_1d": 3, "pendulum": 2, "flexible_joint": 4}
+    orders = {name: cls.flat_orders for name, cls in SYSTEMS.items()}
+    assert orders == {
+        "quadrotor_1d": (3,),
+        "pendulum": (2,),
+        "flexible_joint": (4,),
+        "planar_quadrotor": (3, 3),
+        "two_link_arm": (2, 2),
+    }
+    assert all(cls.flat_order == sum(cls.flat_orders) for cls in SYSTEMS.values())
     true, nominal = make_system("quadrotor_1d"), make_system("quadrotor_1d", variant="nominal")
     assert (true.params.tau, true.params.thrust, true.params.drag) == (0.2, 10.0, 0.3)
     assert (nominal.params.tau, nominal.params.thrust, nominal.params.drag) == (0.15, 7.0, 0.0)
     assert true.input_bounds is None
-    for name in NAMES:
+    for name in SYSTEMS:
         assert make_system(name).params != make_system(name, variant="nominal").params
 
 
