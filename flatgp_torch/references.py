@@ -5,8 +5,15 @@ A flat tracking controller of order :math:`n` needs the reference flat state
 input :math:`v_{ref} = y_{ref}^{(n)}`; :meth:`Reference.flat` returns both. All derivatives
 are closed-form (no numerical differentiation) and vectorised over an array of times.
 
+A system with :math:`p` flat outputs of orders :math:`(n_1, \dots, n_p)` tracks a
+:class:`PerAxisReference`, one scalar reference per output (``num_outputs = p``): the planar
+:class:`Circle`, :class:`FigureEight` and :class:`PerAxisTimeSine`. Its :meth:`~PerAxisReference.flat`
+stacks the chains as the flat state of :class:`~flatgp_torch.systems.FlatSystem` does.
+
 >>> ref = make_reference({"kind": "t_sin", "amplitude": 1.0, "omega": 1.0})
 >>> z_ref, v_ref = ref.flat(0.5, n=3)
+>>> circle = make_reference({"kind": "circle", "radius": 1.0, "omega": 0.5})
+>>> z_ref, v_ref = circle.flat(0.5, n=(3, 3))     # (6,), (2,)
 """
 
 from __future__ import annotations
@@ -25,6 +32,10 @@ FloatArray = NDArray[np.float64]
 
 __all__ = [
     "REFERENCES",
+    "Circle",
+    "FigureEight",
+    "PerAxisReference",
+    "PerAxisTimeSine",
     "Reference",
     "Sinusoid",
     "SmoothStep",
@@ -58,6 +69,8 @@ def _check_order(order: int, name: str = "order") -> int:
 
 class Reference(abc.ABC):
     """A smooth scalar reference :math:`y_{ref}(t)` with closed-form derivatives."""
+
+    num_outputs: int = 1
 
     @abc.abstractmethod
     def _derivatives(self, t: FloatArray, order: int) -> FloatArray:
@@ -219,11 +232,101 @@ class SmoothStep(Reference):
         return result
 
 
+class PerAxisReference(Reference):
+    r"""A reference for :math:`p` flat outputs, one scalar :class:`Reference` per axis.
+
+    :meth:`derivatives` is ``(..., p, order + 1)``; :meth:`flat` takes the orders
+    :math:`(n_1, \dots, n_p)` (one int: the same order on every axis) and returns the stacked
+    chains :math:`z_{ref} = [y_1, \dots, y_1^{(n_1 - 1)}, \dots, y_p, \dots, y_p^{(n_p - 1)}]`
+    and :math:`v_{ref} = (y_1^{(n_1)}, \dots, y_p^{(n_p)})`, shape ``(..., p)``.
+    """
+
+    def __init__(self, axes: Sequence[Reference]) -> None:
+        if len(axes) < 1 or any(axis.num_outputs != 1 for axis in axes):
+            raise ValueError("a per-axis reference needs one or more scalar references")
+        self.axes = tuple(axes)
+        self.num_outputs = len(self.axes)
+
+    def _derivatives(self, t: FloatArray, order: int) -> FloatArray:
+        return np.stack([axis._derivatives(t, order) for axis in self.axes], axis=-2)
+
+    def flat(self, t: ArrayLike, n: int | Sequence[int]) -> tuple[FloatArray, FloatArray]:
+        orders = (n,) * self.num_outputs if isinstance(n, (int, np.integer)) else tuple(n)
+        if len(orders) != self.num_outputs:
+            raise ValueError(f"n must give {self.num_outputs} orders, got {n!r}")
+        chains = [axis.flat(t, order) for axis, order in zip(self.axes, orders, strict=True)]
+        z_ref = np.concatenate([z for z, _ in chains], axis=-1)
+        return z_ref, np.stack([v for _, v in chains], axis=-1)
+
+
+class Circle(PerAxisReference):
+    r"""The circle :math:`(c_x + R\cos(\omega t + \varphi),\ c_z + R\sin(\omega t + \varphi))`.
+
+    Each axis is a :class:`Sinusoid` (:math:`\cos a = \sin(a + \pi/2)`).
+    """
+
+    def __init__(
+        self,
+        radius: float,
+        omega: float,
+        phase: float = 0.0,
+        center_x: float = 0.0,
+        center_z: float = 0.0,
+    ) -> None:
+        phase = _finite("phase", phase)
+        super().__init__(
+            [
+                Sinusoid(radius, omega, phase + np.pi / 2, center_x),
+                Sinusoid(radius, omega, phase, center_z),
+            ]
+        )
+
+
+class FigureEight(PerAxisReference):
+    r"""The figure eight (1:2 Lissajous curve)
+    :math:`(c_x + A_x \sin\omega t,\ c_z + A_z \sin 2\omega t)`, each axis a :class:`Sinusoid`."""
+
+    def __init__(
+        self,
+        amplitude_x: float,
+        amplitude_z: float,
+        omega: float,
+        center_x: float = 0.0,
+        center_z: float = 0.0,
+    ) -> None:
+        omega = _finite("omega", omega)
+        super().__init__(
+            [
+                Sinusoid(amplitude_x, omega, 0.0, center_x),
+                Sinusoid(amplitude_z, 2.0 * omega, 0.0, center_z),
+            ]
+        )
+
+
+class PerAxisTimeSine(PerAxisReference):
+    r"""The paper's training reference on every axis: :math:`y_i(t) = A_i\, t \sin(\omega_i t)`."""
+
+    def __init__(self, amplitudes: Sequence[float], omegas: Sequence[float]) -> None:
+        amplitudes_array = _finite_vector("amplitudes", amplitudes)
+        omegas_array = _finite_vector("omegas", omegas)
+        if amplitudes_array.shape != omegas_array.shape:
+            raise ValueError(
+                f"amplitudes and omegas must have the same length, got "
+                f"{amplitudes_array.size} and {omegas_array.size}"
+            )
+        super().__init__(
+            [TimeSine(a, w) for a, w in zip(amplitudes_array, omegas_array, strict=True)]
+        )
+
+
 REFERENCES: dict[str, type[Reference]] = {
     "sin": Sinusoid,
     "t_sin": TimeSine,
     "smooth_step": SmoothStep,
     "sum_of_sines": SumOfSines,
+    "circle": Circle,
+    "figure_eight": FigureEight,
+    "per_axis_t_sin": PerAxisTimeSine,
 }
 
 

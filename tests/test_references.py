@@ -10,6 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flatgp_torch.references import (
+    Circle,
+    FigureEight,
+    PerAxisReference,
+    PerAxisTimeSine,
     Reference,
     Sinusoid,
     SmoothStep,
@@ -150,3 +154,73 @@ def test_make_reference_kinds_and_errors() -> None:
         Sinusoid(1.0, 1.0).flat(0.0, 0)
     with pytest.raises(ValueError, match="t must be finite"):
         Sinusoid(1.0, 1.0).derivatives(np.nan, 2)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(radius=st.floats(0.1, 3.0), omega=frequency, phase=finite, cx=finite, cz=finite)
+def test_circle_matches_finite_differences_and_geometry(radius, omega, phase, cx, cz) -> None:
+    reference = Circle(radius, omega, phase, cx, cz)
+    times = np.linspace(-2.0, 6.0, 17)
+    assert_derivatives_match_finite_differences(reference, times)
+    d = reference.derivatives(times, 2)  # (T, 2 axes, 3)
+    assert d.shape == (17, 2, 3)
+    np.testing.assert_allclose(np.hypot(d[:, 0, 0] - cx, d[:, 1, 0] - cz), radius, rtol=1e-12)
+    np.testing.assert_allclose(np.hypot(d[:, 0, 1], d[:, 1, 1]), radius * omega, rtol=1e-12)
+    np.testing.assert_allclose(np.hypot(d[:, 0, 2], d[:, 1, 2]), radius * omega**2, rtol=1e-12)
+    np.testing.assert_allclose(d[:, 0, 0], cx + radius * np.cos(omega * times + phase), atol=1e-12)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(ax=finite, az=finite, omega=frequency, cx=finite, cz=finite)
+def test_figure_eight_matches_finite_differences(ax, az, omega, cx, cz) -> None:
+    reference = FigureEight(ax, az, omega, cx, cz)
+    times = np.linspace(-2.0, 6.0, 17)
+    assert_derivatives_match_finite_differences(reference, times)
+    d = reference.derivatives(times, 0)[..., 0]
+    np.testing.assert_allclose(d[:, 0], cx + ax * np.sin(omega * times), atol=1e-12)
+    np.testing.assert_allclose(d[:, 1], cz + az * np.sin(2 * omega * times), atol=1e-12)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(terms=st.lists(st.tuples(finite, frequency), min_size=1, max_size=3))
+def test_per_axis_time_sine_matches_finite_differences(terms) -> None:
+    amplitudes, omegas = (list(column) for column in zip(*terms, strict=True))
+    reference = PerAxisTimeSine(amplitudes, omegas)
+    times = np.linspace(0.0, 8.0, 17)
+    assert_derivatives_match_finite_differences(reference, times)
+    d = reference.derivatives(times, 0)[..., 0]
+    np.testing.assert_allclose(
+        d,
+        np.array(amplitudes) * times[:, None] * np.sin(np.array(omegas) * times[:, None]),
+        atol=1e-12,
+    )
+
+
+def test_per_axis_flat_stacks_the_chains() -> None:
+    reference = FigureEight(1.0, 0.5, 0.7)
+    t = np.linspace(0.0, 5.0, 11)
+    d = reference.derivatives(t, 3)
+    z_ref, v_ref = reference.flat(t, (3, 2))
+    assert z_ref.shape == (11, 5) and v_ref.shape == (11, 2)
+    np.testing.assert_array_equal(z_ref, np.concatenate([d[:, 0, :3], d[:, 1, :2]], axis=-1))
+    np.testing.assert_array_equal(v_ref, np.stack([d[:, 0, 3], d[:, 1, 2]], axis=-1))
+    z0, v0 = reference.flat(1.0, 3)
+    assert z0.shape == (6,) and v0.shape == (2,) and reference.num_outputs == 2
+    assert TimeSine(1.0, 1.0).num_outputs == 1
+
+
+def test_planar_kinds_and_errors() -> None:
+    circle = make_reference({"kind": "circle", "radius": 1.0, "omega": 0.5})
+    assert isinstance(circle, Circle)
+    eight = make_reference({"kind": "figure_eight", "amplitude_x": 1, "amplitude_z": 1, "omega": 1})
+    assert isinstance(eight, FigureEight)
+    family = make_reference({"kind": "per_axis_t_sin", "amplitudes": [1, 2], "omegas": [1, 2]})
+    assert isinstance(family, PerAxisTimeSine) and family.num_outputs == 2
+    with pytest.raises(ValueError, match="same length"):
+        PerAxisTimeSine([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match=r"n must give 2 orders"):
+        circle.flat(0.0, (3, 3, 3))
+    with pytest.raises(ValueError, match="scalar references"):
+        PerAxisReference([circle])
+    with pytest.raises(ValueError, match="amplitude must be finite"):
+        Circle(float("nan"), 1.0)
