@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,22 +35,27 @@ from flatgp_torch.gp.conversion import (
 )
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.gp.kernels import ControlAffineKernel
+from flatgp_torch.gp.multi_output_file import write_multi_output_file
 from flatgp_torch.gp.posterior_file import PosteriorFile, write_posterior_file
 
-__all__ = ["export_posterior"]
+__all__ = ["export_posterior", "posterior_contents"]
 
 #: Relative jitters (times the mean of diag(K + sigma^2 I)) tried after a failed Cholesky.
 _JITTERS = (1e-10, 1e-9, 1e-8, 1e-7, 1e-6)
 
 
 def export_posterior(
-    model: ExactGP,
+    model: ExactGP | Sequence[ExactGP],
     path: str | os.PathLike[str],
     *,
     metadata: Mapping[str, Any] | None = None,
     max_cholesky_size: int = MAX_CHOLESKY_SIZE,
 ) -> Path:
     r"""Write the exact float64 posterior of a fitted control-affine GP to a safetensors file.
+
+    ``model`` may also be a sequence of :math:`p \ge 2` such models, one per flat output (e.g.
+    :attr:`~flatgp_torch.gp.multi_output.MultiOutputFit.models`): they are written to ONE file,
+    one section per output (:mod:`~flatgp_torch.gp.multi_output_file`), each exported as below.
 
     :math:`K + \sigma^2 I` is rebuilt in float64 (from a float64 copy of the model, whatever its
     dtype) from the model's hyperparameters with the same
@@ -71,6 +76,22 @@ def export_posterior(
         config passes ``gp.max_cholesky_size``); larger models are refused rather than approximated.
     :returns: ``path`` as a :class:`~pathlib.Path`.
     """
+    user_metadata = dict(metadata or {})
+    try:
+        json.dumps(user_metadata, allow_nan=False)
+    except (TypeError, ValueError) as error:
+        raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
+    if isinstance(model, Sequence):
+        sections = [posterior_contents(output, {}, max_cholesky_size) for output in model]
+        return write_multi_output_file(path, sections, user_metadata)
+    return write_posterior_file(path, posterior_contents(model, user_metadata, max_cholesky_size))
+
+
+def posterior_contents(
+    model: ExactGP, user_metadata: Mapping[str, Any], max_cholesky_size: int
+) -> PosteriorFile:
+    """The :class:`~flatgp_torch.gp.posterior_file.PosteriorFile` of one model (see
+    :func:`export_posterior`)."""
     # Transformed hyperparameters (softplus of the raw values) are evaluated in float64 too.
     model = copy.deepcopy(model).to(torch.float64)
     kernel = model.covar_module
@@ -104,11 +125,6 @@ def export_posterior(
             f"ControlAffineKernel.active_dims={kernel.active_dims.tolist()} is not supported: "
             "export a model whose train inputs are exactly [z, u]"
         )
-    if user_metadata := dict(metadata or {}):
-        try:
-            json.dumps(user_metadata, allow_nan=False)
-        except (TypeError, ValueError) as error:
-            raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
     num_inputs = kernel.num_inputs
     state_dim = width - num_inputs
     alpha_kernel = stationary_kernel_from_gpytorch(kernel.alpha_kernel, state_dim, "alpha_kernel")
@@ -128,7 +144,7 @@ def export_posterior(
     factor, jitter = _cholesky_with_jitter(torch.from_numpy(gram))
     residual = targets - torch.from_numpy(prior_mean_train)
     weights = torch.cholesky_solve(residual[:, None], factor)[:, 0]
-    contents = PosteriorFile(
+    return PosteriorFile(
         train_inputs=train_inputs,
         num_inputs=num_inputs,
         weights=weights.numpy(),
@@ -141,7 +157,6 @@ def export_posterior(
         jitter=jitter,
         user_metadata=user_metadata,
     )
-    return write_posterior_file(path, contents)
 
 
 def _cholesky_with_jitter(matrix: torch.Tensor) -> tuple[torch.Tensor, float]:

@@ -52,9 +52,9 @@ from flatgp_torch.gp.np_kernels import (
     profile_of_squared_distance,
     squared_distances,
 )
-from flatgp_torch.gp.posterior_file import MeanSpec, read_posterior_file
+from flatgp_torch.gp.posterior_file import MeanSpec, PosteriorFile, read_posterior_file
 
-__all__ = ["AffinePosterior", "PriorMean", "load_posterior"]
+__all__ = ["AffinePosterior", "PriorMean", "load_posterior", "posterior_from_contents"]
 
 FloatArray = NDArray[np.float64]
 #: ``fn(z (B, n)) -> (alpha_hat (B,), beta_hat (B, m))``: a prior mean affine in ``u``.
@@ -344,15 +344,16 @@ def load_posterior(
         mean is missing or inconsistent.
     """
     contents, header = read_posterior_file(path)
+    return posterior_from_contents(contents, header, path, prior_mean)
+
+
+def posterior_from_contents(
+    contents: PosteriorFile, header: Mapping[str, Any], path: Any, prior_mean: PriorMean | None
+) -> AffinePosterior:
+    """The :class:`AffinePosterior` of a file's ``contents`` (``path`` names it in errors)."""
     try:
         resolved = _resolve_prior_mean(contents.mean, prior_mean, contents.num_inputs)
-        _check_prior_mean(
-            resolved,
-            contents.mean.constant,
-            contents.train_inputs,
-            contents.prior_mean_train,
-            contents.num_inputs,
-        )
+        _check_prior_mean(resolved, contents)
         return AffinePosterior(
             train_inputs=contents.train_inputs,
             weights=contents.weights,
@@ -424,15 +425,12 @@ def _single_query_prior_mean(
     return of_floats
 
 
-def _check_prior_mean(
-    prior_mean: PriorMean | None,
-    mean_constant: float,
-    train_inputs: FloatArray,
-    exported: FloatArray,
-    num_inputs: int,
-) -> None:
+def _check_prior_mean(prior_mean: PriorMean | None, contents: PosteriorFile) -> None:
     """Refuse a prior mean that does not reproduce the exported one at the training inputs."""
-    rebuilt = np.full(train_inputs.shape[0], mean_constant)
+    train_inputs, exported, num_inputs = (
+        contents.train_inputs, contents.prior_mean_train, contents.num_inputs
+    )  # fmt: skip
+    rebuilt = np.full(train_inputs.shape[0], contents.mean.constant)
     if prior_mean is not None:
         z, u = train_inputs[:, :-num_inputs], train_inputs[:, -num_inputs:]
         alpha_hat, beta_hat = (np.asarray(part, dtype=np.float64) for part in prior_mean(z))

@@ -18,6 +18,11 @@ and of every tensor. :func:`write_posterior_file` and :func:`read_posterior_file
 code that knows this layout; both sides go through :class:`PosteriorFile` and the typed header
 :class:`PosteriorHeader` (validated by the one schema mechanism, :mod:`flatgp_torch.schema`).
 Every problem with a file is a :class:`PosteriorFileError` naming the file.
+
+A file of :math:`p > 1` flat outputs (:mod:`~flatgp_torch.gp.multi_output_file`) holds the
+tensors of output :math:`i` under ``outputs.<i>.`` and a header with ``num_outputs`` and the
+list of the outputs' headers; the payload functions here (:func:`read_payload`,
+:func:`write_payload`, :func:`encode_posterior`, :func:`decode_posterior`) serve both.
 """
 
 from __future__ import annotations
@@ -49,7 +54,11 @@ __all__ = [
     "PosteriorFileError",
     "PosteriorHeader",
     "checksum",
+    "decode_posterior",
+    "encode_posterior",
+    "read_payload",
     "read_posterior_file",
+    "write_payload",
     "write_posterior_file",
 ]
 
@@ -201,6 +210,22 @@ def checksum(header: Mapping[str, Any], tensors: Mapping[str, FloatArray]) -> st
 
 def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) -> Path:
     """Write ``contents`` to ``path`` atomically (temporary file, fsync, rename); return the path."""
+    data, tensors = encode_posterior(contents)
+    data["sha256"] = checksum(data, tensors)
+    write_payload(path, data, tensors)
+    return Path(path)
+
+
+def write_payload(
+    path: str | os.PathLike[str], header: Mapping[str, Any], tensors: Mapping[str, FloatArray]
+) -> None:
+    """Write ``tensors`` with the JSON ``header`` atomically (temporary file, fsync, rename)."""
+    with atomic_path(path) as tmp:
+        safetensors.numpy.save_file(dict(tensors), tmp, metadata={_HEADER_KEY: json.dumps(header)})
+
+
+def encode_posterior(contents: PosteriorFile) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+    """The header data (without its checksum) and the tensors of ``contents``."""
     tensors = {
         "train_inputs": contents.train_inputs,
         "weights": contents.weights,
@@ -239,11 +264,7 @@ def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) 
         cholesky=CholeskyHeader(jitter=contents.jitter),
         user=dict(contents.user_metadata),
     )
-    data = to_data(header)
-    data["sha256"] = checksum(data, tensors)
-    with atomic_path(path) as tmp:
-        safetensors.numpy.save_file(tensors, tmp, metadata={_HEADER_KEY: json.dumps(data)})
-    return Path(path)
+    return to_data(header), tensors
 
 
 def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, dict[str, Any]]:
@@ -253,6 +274,22 @@ def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, di
     :raises ValueError: naming the file, if it is truncated, not a posterior file, of another
         schema version, fails its SHA-256 checksum, or has inconsistent shapes or specs.
     """
+    file = Path(path)
+    raw, tensors = read_payload(file)
+    if raw.get("num_outputs", 1) != 1:
+        raise PosteriorFileError(
+            f"{file}: holds {raw['num_outputs']} flat outputs; load it with "
+            "flatgp_torch.gp.multi_output_posterior.load_posterior"
+        )
+    try:
+        return decode_posterior(raw, tensors), raw
+    except (KeyError, TypeError, ValueError) as error:
+        raise PosteriorFileError(f"{file}: {error}") from None
+
+
+def read_payload(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+    """The JSON header (schema name and version checked) and the tensors of a posterior file,
+    after its SHA-256 checksum is verified; raises :class:`PosteriorFileError` naming the file."""
     file = Path(path)
     data = file.read_bytes()
     raw = _read_header(data, file)
@@ -264,10 +301,12 @@ def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, di
         raise PosteriorFileError(
             f"{file}: SHA-256 checksum mismatch, the file was modified or corrupted"
         )
-    try:
-        return _contents(build(PosteriorHeader, raw, "header"), tensors), raw
-    except (KeyError, TypeError, ValueError) as error:
-        raise PosteriorFileError(f"{file}: {error}") from None
+    return raw, tensors
+
+
+def decode_posterior(raw: Mapping[str, Any], tensors: Mapping[str, FloatArray]) -> PosteriorFile:
+    """The contents described by the header data ``raw`` (validated as a :class:`PosteriorHeader`)."""
+    return _contents(build(PosteriorHeader, raw, "header"), tensors)
 
 
 def _read_header(data: bytes, file: Path) -> dict[str, Any]:
