@@ -30,7 +30,7 @@ EXCITATION = {
 def random_states(system: FlatSystem, rng: np.random.Generator, size: int = 64) -> np.ndarray:
     x = rng.uniform(-1.0, 1.0, size=(size, system.state_dim))
     if isinstance(system, PlanarQuadrotor):
-        x[:, 4] *= 1.4  # pitch
+        x[:, 4] *= 2.5  # pitch beyond pi/2: the half-angle atan2 of flat_to_state
         x[:, 5] = rng.uniform(3.0, 20.0, size)  # thrust > 0
     return x
 
