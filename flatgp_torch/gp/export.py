@@ -53,9 +53,10 @@ def export_posterior(
 ) -> Path:
     r"""Write the exact float64 posterior of a fitted control-affine GP to a safetensors file.
 
-    ``model`` may also be a sequence of :math:`p \ge 2` such models, one per flat output (e.g.
-    :attr:`~flatgp_torch.gp.multi_output.MultiOutputFit.models`): they are written to ONE file,
-    one section per output (:mod:`~flatgp_torch.gp.multi_output_file`), each exported as below.
+    ``model`` may also be a sequence of such models, one per flat output (e.g.
+    :attr:`~flatgp_torch.gp.multi_output.MultiOutputFit.models`): one model is written as itself;
+    :math:`p \ge 2` go to ONE file, one section per output
+    (:mod:`~flatgp_torch.gp.multi_output_file`), each exported as below.
 
     :math:`K + \sigma^2 I` is rebuilt in float64 (from a float64 copy of the model, whatever its
     dtype) from the model's hyperparameters with the same
@@ -81,10 +82,12 @@ def export_posterior(
         json.dumps(user_metadata, allow_nan=False)
     except (TypeError, ValueError) as error:
         raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
-    if isinstance(model, Sequence):
-        sections = [posterior_contents(output, {}, max_cholesky_size) for output in model]
-        return write_multi_output_file(path, sections, user_metadata)
-    return write_posterior_file(path, posterior_contents(model, user_metadata, max_cholesky_size))
+    outputs = list(model) if isinstance(model, Sequence) else [model]
+    if len(outputs) == 1:
+        contents = posterior_contents(outputs[0], user_metadata, max_cholesky_size)
+        return write_posterior_file(path, contents)
+    sections = [posterior_contents(output, {}, max_cholesky_size) for output in outputs]
+    return write_multi_output_file(path, sections, user_metadata)
 
 
 def posterior_contents(

@@ -110,7 +110,9 @@ def test_exported_file_matches_gpytorch_for_every_output(fitted, tmp_path, rng) 
 def test_single_output_keeps_todays_posterior(tmp_path, rng) -> None:
     train_x, train_y = data(rng)
     fit = fit_multi_output(train_x, train_y[:, :1], num_inputs=M, iterations=5, progress=False)
-    path = export_posterior(fit.models[0], tmp_path / "one.safetensors")
+    path = export_posterior(fit.models, tmp_path / "one.safetensors")  # a sequence of one
+    alone = export_posterior(fit.models[0], tmp_path / "alone.safetensors")
+    assert path.read_bytes() == alone.read_bytes()
     posterior, reference = load_posterior(path), load_single_output(path)
     assert type(posterior) is AffinePosterior
     z = rng.normal(size=(4, NUM_FLAT))
