@@ -7,11 +7,14 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch.systems import SYSTEMS, FlatSystem, PlanarQuadrotor, make_system
 from flatgp_torch.systems.integration import integrate_hold
+from tests.helpers.budget import examples
 
 NAMES = sorted(n for n, c in SYSTEMS.items() if c.num_outputs > 1 or c.num_inputs > 1)
 # Open-loop excitation u(t) (m,) and initial state, inside the flat maps' domain.
@@ -263,3 +266,25 @@ def test_shape_errors() -> None:
         plant.flat_input(np.zeros(6), 1.0)
     with pytest.raises(ValueError, match=r"'thrust_gain' must be > 0"):
         make_system("planar_quadrotor", {"thrust_gain": 0.0})
+
+
+coordinate = st.floats(-5.0, 5.0, allow_nan=False)
+
+
+@settings(max_examples=examples(50), deadline=None)
+@given(
+    position=st.tuples(coordinate, coordinate, coordinate, coordinate),
+    pitch=st.floats(-3.0, 3.0),
+    thrust=st.floats(0.5, 40.0),
+    inputs=st.tuples(coordinate, coordinate),
+)
+def test_planar_quadrotor_maps_invert_each_other(position, pitch, thrust, inputs) -> None:
+    """Any state with T > 0 and |theta| < pi: x -> z -> x, and u -> v -> u through the
+    decoupling matrix, for the true and the nominal parameters."""
+    x = np.array([*position, pitch, thrust])
+    u = np.array(inputs)
+    for variant in ("true", "nominal"):
+        plant = make_system("planar_quadrotor", variant=variant)
+        z = plant.state_to_flat(x)
+        np.testing.assert_allclose(plant.flat_to_state(z), x, rtol=1e-12, atol=1e-11)
+        np.testing.assert_allclose(plant.inverse(z, plant.flat_input(z, u)), u, atol=1e-8)
