@@ -7,8 +7,8 @@ are closed-form (no numerical differentiation) and vectorised over an array of t
 
 A system with :math:`p` flat outputs of orders :math:`(n_1, \dots, n_p)` tracks a
 :class:`PerAxisReference`, one scalar reference per output (``num_outputs = p``): the planar
-:class:`Circle`, :class:`FigureEight` and :class:`PerAxisTimeSine`. Its :meth:`~PerAxisReference.flat`
-stacks the chains as the flat state of :class:`~flatgp_torch.systems.FlatSystem` does.
+:class:`Circle`, :class:`FigureEight` and :class:`PerAxisTimeSine`. Its
+:meth:`~PerAxisReference.flat` stacks the chains as the flat state of :class:`~flatgp_torch.systems.FlatSystem` does.
 
 >>> ref = make_reference({"kind": "t_sin", "amplitude": 1.0, "omega": 1.0})
 >>> z_ref, v_ref = ref.flat(0.5, n=3)
@@ -260,7 +260,7 @@ class PerAxisReference(Reference):
 
 
 class Circle(PerAxisReference):
-    r"""The circle :math:`(c_x + R\cos(\omega t + \varphi),\ c_z + R\sin(\omega t + \varphi))`.
+    r"""The circle :math:`(c_x + R\cos(\omega t + \varphi), c_z + R\sin(\omega t + \varphi))`.
 
     Each axis is a :class:`Sinusoid` (:math:`\cos a = \sin(a + \pi/2)`).
     """

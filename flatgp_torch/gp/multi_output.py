@@ -1,4 +1,4 @@
-r"""Learning the flat input of :math:`p` outputs: one control-affine GP per output, trained as one batch.
+r"""Learning the flat input of :math:`p` outputs: one control-affine GP each, trained as one batch.
 
 For a system with flat input :math:`v = (v_1, \dots, v_p)`, output :math:`i` gets its own
 :class:`~flatgp_torch.gp.model.ControlAffineGP` on the shared inputs :math:`x_j = [z_j, u_j]`,

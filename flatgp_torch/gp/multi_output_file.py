@@ -1,4 +1,4 @@
-r"""The on-disk format of the posterior of :math:`p > 1` flat outputs: one file, one section per output.
+r"""The file format of the posterior of :math:`p > 1` flat outputs: one file, one section each.
 
 A system with flat outputs :math:`y_1, \dots, y_p` has one control-affine GP per output
 (:mod:`~flatgp_torch.gp.multi_output`), each with its own hyperparameters and targets. Their

@@ -78,8 +78,11 @@ class MultiOutputPosterior:
         return self._metadata
 
     def affine_form(self, z: ArrayLike) -> AffineForm:
-        r"""``c (..., p, m + 1)`` and ``Sigma (..., p, m + 1, m + 1)`` at ``z`` (``(n,)`` or ``(B, n)``):
-        output :math:`i` has mean :math:`c_i^\top \bar u` and variance :math:`\bar u^\top \Sigma_i \bar u`."""
+        r"""``c (..., p, m + 1)`` and ``Sigma (..., p, m + 1, m + 1)`` at ``z`` (``(n,)``, ``(B, n)``).
+
+        Output :math:`i` has mean :math:`c_i^\top \bar u` and variance
+        :math:`\bar u^\top \Sigma_i \bar u`.
+        """
         forms = [output.affine_form(z) for output in self.outputs]
         return AffineForm(
             np.stack([form.c for form in forms], axis=-2),
@@ -123,7 +126,7 @@ def load_posterior(
             raise PosteriorFileError(f"{Path(path)}: {error}") from None
         return posterior_from_contents(contents, header, path, prior_mean)  # type: ignore[arg-type]
     sections, header = read_multi_output_file(path, payload)
-    means = [None] * len(sections) if prior_mean is None else list(prior_mean)  # type: ignore[arg-type]
+    means = [None] * len(sections) if prior_mean is None else list(prior_mean)  # type: ignore
     if len(means) != len(sections):
         raise ValueError(
             f"{Path(path)}: prior_mean has {len(means)} entries for {len(sections)} outputs"

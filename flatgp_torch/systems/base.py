@@ -141,7 +141,7 @@ def flat_map(argument: str) -> Callable[[Formula], Callable[[Any, Any], Any]]:
 
 
 def _stack_matrix(xp: Any, rows: list[list[Any]]) -> Any:
-    """Broadcast the entries of ``rows`` (``p`` lists of ``m``) and stack them to ``(..., p, m)``."""
+    """Broadcast the entries of ``rows`` (``p`` lists of ``m``), stack them to ``(..., p, m)``."""
     stacked = stack_last(xp, [entry for row in rows for entry in row])
     return stacked.reshape(*stacked.shape[:-1], len(rows), len(rows[0]))
 
@@ -150,8 +150,8 @@ class FlatSystem(abc.ABC):
     r"""A control-affine plant, flat in its outputs :math:`y` of orders ``flat_orders``.
 
     Subclasses set the class attributes (``flat_order`` for one output, or ``flat_orders``
-    :math:`(n_1, \dots, n_p)` for several; the other follows), the parameter dataclass ``Params`` with its
-    ``TRUE_PARAMS`` and ``NOMINAL_PARAMS`` instances, and implement :meth:`vector_field`
+    :math:`(n_1, \dots, n_p)` for several; the other follows), the parameter dataclass
+    ``Params`` with its ``TRUE_PARAMS`` and ``NOMINAL_PARAMS`` instances, and implement :meth:`vector_field`
     (from which :meth:`dynamics` follows) and the five maps below it (best as formulas
     decorated with :func:`flat_map`); :meth:`flat_input` and :meth:`inverse` follow from
     :meth:`alpha` and :meth:`beta`.
@@ -255,9 +255,9 @@ class FlatSystem(abc.ABC):
         r""":math:`(\alpha(z), \beta(z))` of ONE flat state given as its ``n`` components (floats).
 
         Two floats for one output and one input; for several, the list of ``p`` floats and the
-        ``p`` rows of ``m`` floats. The per-step path of the controllers and of the GP prior mean: the :func:`flat_map`
-        formulas evaluated directly on the floats, bit-identical to :meth:`alpha` and
-        :meth:`beta` of the same state, without their dispatch.
+        ``p`` rows of ``m`` floats. The per-step path of the controllers and of the GP prior
+        mean: the :func:`flat_map` formulas evaluated directly on the floats, bit-identical to
+        :meth:`alpha` and :meth:`beta` of the same state, without their dispatch.
         """
         return _of_floats(type(self).alpha, self, z), _of_floats(type(self).beta, self, z)
 

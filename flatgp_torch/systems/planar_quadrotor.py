@@ -1,4 +1,4 @@
-r"""A planar (2-D) quadrotor with a first-order pitch loop and the thrust extended by one integrator.
+r"""A planar quadrotor with a first-order pitch loop and its thrust extended by one integrator.
 
 State :math:`x = [p_x, \dot p_x, p_z, \dot p_z, \theta, T]` (horizontal and vertical position
 and velocity, pitch, mass-normalised thrust), inputs :math:`u = (u_1, u_2)` = (thrust-rate

@@ -1,4 +1,4 @@
-r"""A fully actuated planar two-link arm in a vertical plane, flat in its joint angles (orders 2 + 2).
+r"""A fully actuated two-link arm in a vertical plane, flat in its joint angles (orders 2 + 2).
 
 State :math:`x = [q_1, \dot q_1, q_2, \dot q_2]` (shoulder and elbow angle and rate; :math:`q_1`
 from the horizontal, :math:`q_2` relative to the first link), inputs :math:`u = (\tau_1,
