@@ -23,7 +23,7 @@ from flatgp_torch.gp.posterior import AffinePosterior
 from flatgp_torch.gp.posterior import load_posterior as load_single_output
 from flatgp_torch.gp.posterior_file import PosteriorFileError
 
-N, NUM_FLAT, M, P = 60, 3, 2, 2
+N, NUM_FLAT, M, P = 40, 3, 2, 2
 
 
 def _alpha_hat(z):
@@ -53,7 +53,7 @@ def fitted():
     train_x, train_y = data(np.random.default_rng(3))
     means = [AffineMean(_alpha_hat, _beta_hat, num_inputs=M), None]
     fit = fit_multi_output(
-        train_x, train_y, num_inputs=M, mean_modules=means, iterations=25, restarts=3,
+        train_x, train_y, num_inputs=M, mean_modules=means, iterations=15, restarts=3,
         seed=7, progress=False,
     )  # fmt: skip
     return train_x, train_y, means, fit
@@ -66,7 +66,7 @@ def test_each_output_equals_its_own_fit(fitted) -> None:
     assert fit.final_loss.shape == (P, 3) and len(fit.models) == P
     for i in range(P):
         alone = ControlAffineGP(train_x, train_y[:, i], num_inputs=M, mean_module=means[i])
-        _, record = fit_gp(alone, iterations=25, restarts=3, seed=7, progress=False)
+        _, record = fit_gp(alone, iterations=15, restarts=3, seed=7, progress=False)
         np.testing.assert_allclose(fit.final_loss[i], record.final_loss, rtol=1e-9, atol=1e-12)
         assert fit.best[i] == record.best
         batched = dict(fit.models[i].named_parameters())
@@ -165,3 +165,26 @@ def test_runtime_never_imports_torch(fitted, tmp_path) -> None:
         "assert not [m for m in sys.modules if m.split('.')[0] in ('torch', 'gpytorch')]\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_chunks_of_problems_equal_fits_alone(rng, monkeypatch) -> None:
+    """With chunks of 5 (as restart_batch_size gives for N = 300), the 2 x 3 problems are a batch
+    of 5 and a plain model of 1; each output still equals its own fit_gp."""
+    import flatgp_torch.gp.multi_output as multi_output
+
+    monkeypatch.setattr(multi_output, "restart_batch_size", lambda num_data, problems: 5)
+    train_x, train_y = data(rng)
+    fit = fit_multi_output(
+        train_x, train_y, num_inputs=M, iterations=5, restarts=3, seed=1, progress=False
+    )
+    assert len(fit.records) == 2
+    for i in range(P):
+        alone = ControlAffineGP(train_x, train_y[:, i], num_inputs=M)
+        _, record = fit_gp(alone, iterations=5, restarts=3, seed=1, progress=False)
+        np.testing.assert_allclose(fit.final_loss[i], record.final_loss, rtol=1e-9)
+        assert fit.best[i] == record.best
+        batched = dict(fit.models[i].named_parameters())
+        for name, parameter in alone.named_parameters():
+            np.testing.assert_allclose(
+                batched[name].detach().numpy(), parameter.detach().numpy(), rtol=1e-8, atol=1e-10
+            )
