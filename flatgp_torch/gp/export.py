@@ -36,6 +36,8 @@ from flatgp_torch.gp.conversion import (
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.gp.kernels import ControlAffineKernel
 from flatgp_torch.gp.posterior_file import PosteriorFile, write_posterior_file
+from flatgp_torch.gp.sparse_export import export_sparse_posterior
+from flatgp_torch.gp.sparse_model import SparseControlAffineGP
 
 __all__ = ["export_posterior"]
 
@@ -44,7 +46,7 @@ _JITTERS = (1e-10, 1e-9, 1e-8, 1e-7, 1e-6)
 
 
 def export_posterior(
-    model: ExactGP,
+    model: ExactGP | SparseControlAffineGP,
     path: str | os.PathLike[str],
     *,
     metadata: Mapping[str, Any] | None = None,
@@ -59,8 +61,11 @@ def export_posterior(
     :math:`10^{-10}, \dots, 10^{-6}` times the mean diagonal is added, and the one used is
     recorded under ``"cholesky"`` in the metadata) and :math:`a = (K + \sigma^2 I)^{-1}(y - m(X))`
     is solved with it. No conjugate gradients, whatever ``gpytorch.settings`` say.
+    A :class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP` is written as a sparse posterior
+    by :func:`~flatgp_torch.gp.sparse_export.export_sparse_posterior` (``max_cholesky_size`` then
+    bounds its :math:`M` inducing points).
 
-    :param model: a non-batched ``ExactGP`` whose ``covar_module`` is a
+    :param model: a :class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP`, or a non-batched ``ExactGP`` whose ``covar_module`` is a
         :class:`~flatgp_torch.ControlAffineKernel` with supported block kernels (RBF, Matern
         1/2, 3/2, 5/2, each bare or in a ``ScaleKernel``, ARD or not), a ``GaussianLikelihood``
         and a ``ZeroMean``, ``ConstantMean`` or :class:`~flatgp_torch.AffineMean`.
@@ -71,6 +76,13 @@ def export_posterior(
         config passes ``gp.max_cholesky_size``); larger models are refused rather than approximated.
     :returns: ``path`` as a :class:`~pathlib.Path`.
     """
+    if isinstance(model, SparseControlAffineGP):
+        return export_sparse_posterior(
+            model,
+            path,
+            user_metadata=_json_metadata(metadata),
+            max_cholesky_size=max_cholesky_size,
+        )
     # Transformed hyperparameters (softplus of the raw values) are evaluated in float64 too.
     model = copy.deepcopy(model).to(torch.float64)
     kernel = model.covar_module
@@ -104,11 +116,7 @@ def export_posterior(
             f"ControlAffineKernel.active_dims={kernel.active_dims.tolist()} is not supported: "
             "export a model whose train inputs are exactly [z, u]"
         )
-    if user_metadata := dict(metadata or {}):
-        try:
-            json.dumps(user_metadata, allow_nan=False)
-        except (TypeError, ValueError) as error:
-            raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
+    user_metadata = _json_metadata(metadata)
     num_inputs = kernel.num_inputs
     state_dim = width - num_inputs
     alpha_kernel = stationary_kernel_from_gpytorch(kernel.alpha_kernel, state_dim, "alpha_kernel")
@@ -161,3 +169,13 @@ def _cholesky_with_jitter(matrix: torch.Tensor) -> tuple[torch.Tensor, float]:
         f"K + sigma^2 I (N={matrix.shape[0]}) is not positive definite even with jitter "
         f"{tried[-1]:.3g} (tried {', '.join(f'{t:.3g}' for t in tried)})"
     )
+
+
+def _json_metadata(metadata: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``metadata`` as a dict, refused (TypeError) unless it is JSON-serialisable without NaN."""
+    user_metadata = dict(metadata or {})
+    try:
+        json.dumps(user_metadata, allow_nan=False)
+    except (TypeError, ValueError) as error:
+        raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
+    return user_metadata

@@ -27,6 +27,11 @@ runtime projects it onto the PSD cone (:func:`flatgp_torch._psd.project_psd`, th
 Frobenius-nearest PSD matrix), which removes the round-off that could make it indefinite.
 For :math:`m = 1` the paper's coefficients are :math:`\gamma = (c_0, c_1, \Sigma_{00}, 2\Sigma_{01}, \Sigma_{11})`.
 
+A sparse GP (:mod:`~flatgp_torch.gp.sparse_arrays`) has this form with the inducing points as
+training inputs, :math:`L L^\top = K_{ZZ} + \epsilon I`, :math:`a = L^{-\top}\mu`, :math:`S = R R^\top`
+and :math:`\Sigma = \operatorname{diag}(\dots) + \epsilon e_0 e_0^\top - W^\top W + W^\top R R^\top W`
+(factors, not :math:`Q = L^{-\top}(S - I)L^{-1}`: ``benchmarks/bench_sparse.py``).
+
 The file format is :mod:`flatgp_torch.gp.posterior_file`, the export from gpytorch
 :mod:`flatgp_torch.gp.export`; loading and querying need numpy, scipy and safetensors only.
 """
@@ -52,7 +57,7 @@ from flatgp_torch.gp.np_kernels import (
     profile_of_squared_distance,
     squared_distances,
 )
-from flatgp_torch.gp.posterior_file import MeanSpec, read_posterior_file
+from flatgp_torch.gp.posterior_file import MeanSpec, check_prior_mean, read_posterior_file
 
 __all__ = ["AffinePosterior", "PriorMean", "load_posterior"]
 
@@ -85,6 +90,9 @@ class AffinePosterior:
     :param mean_constant: constant added to :math:`c_0` (a folded ``ConstantMean``).
     :param prior_mean: affine prior mean ``fn(z (B, n)) -> (alpha (B,), beta (B, m))`` or None.
     :param metadata: the file's metadata, exposed as :attr:`metadata`.
+    :param variational_factor: a sparse posterior's ``(M, M)`` :math:`R` (the module docstring),
+        with ``train_inputs`` the inducing points and ``weights`` :math:`w`; None for an exact one.
+    :param variance_jitter: :math:`\epsilon` of a sparse posterior, added to :math:`\Sigma_{00}`.
 
     Example (``m == 1``; ``z`` of the flat order the model was trained on)::
 
@@ -106,6 +114,8 @@ class AffinePosterior:
         mean_constant: float = 0.0,
         prior_mean: PriorMean | None = None,
         metadata: Mapping[str, Any] | None = None,
+        variational_factor: FloatArray | None = None,
+        variance_jitter: float = 0.0,
     ) -> None:
         num_train, width = train_inputs.shape
         if weights.shape != (num_train,) or cholesky_factor.shape != (num_train, num_train):
@@ -133,6 +143,8 @@ class AffinePosterior:
             [np.ones(num_train), u_train]
         )
         self._prior_covariance = np.diag(outputscales[self._row_block])
+        self._prior_covariance[0, 0] += variance_jitter
+        self._variational_factor = variational_factor
         self._inverse_lengthscales = np.stack([b.inverse_lengthscales(self._n) for b in blocks])
         z_train = train_inputs[:, None, : self._n] * self._inverse_lengthscales  # (N, K, n)
         self._scaled_train = np.ascontiguousarray(z_train.transpose(1, 2, 0))  # (K, n, N)
@@ -295,7 +307,7 @@ class AffinePosterior:
             c[0] += alpha_hat
             for j, beta_j in enumerate(beta_hat, start=1):
                 c[j] += beta_j
-        gram = w @ w.T
+        gram = self._reduction(w)
         if self._m == 1:
             (g00, g01), (_, g11) = gram.tolist()
             v0, v1 = self._prior_variances
@@ -307,11 +319,22 @@ class AffinePosterior:
         """``(c (B, m+1), Sigma (B, m+1, m+1))`` for ``queries (B, n)``, one BLAS product."""
         batch, num_train, width = queries.shape[0], self.num_train, self._m + 1
         rows = self._kernel_vectors(queries).reshape(width * batch, num_train)
-        w = self._whiten(rows).reshape(width, batch, num_train)
+        w = self._whiten(rows)
         c = self._mean_coefficients(rows, queries)
-        # einsum sums w_i w_j and w_j w_i in the same order: Sigma is exactly symmetric.
-        sigma = self._prior_covariance - np.einsum("ibn,jbn->bij", w, w)
-        return c, project_psd(sigma)
+        return c, project_psd(self._prior_covariance - self._reduction(w, batch))
+
+    def _reduction(self, w: FloatArray, batch: int | None = None) -> FloatArray:
+        r""":math:`W^\top W` (sparse: :math:`- W^\top R R^\top W`) of ``w ((m + 1) B, N)``, ``(B, m + 1,
+        m + 1)`` (``batch=None``: ``(m + 1, m + 1)``); SYRK / einsum products, exactly symmetric."""
+        restored = None if self._variational_factor is None else w @ self._variational_factor
+        if batch is None:
+            return w @ w.T if restored is None else w @ w.T - restored @ restored.T
+        shape = (self._m + 1, batch, self.num_train)
+        gram = np.einsum("ibn,jbn->bij", w.reshape(shape), w.reshape(shape))
+        if restored is not None:
+            restored = restored.reshape(shape)
+            gram -= np.einsum("ibn,jbn->bij", restored, restored)
+        return gram
 
 
 def _lower_triangular_inverse(factor: FloatArray) -> FloatArray:
@@ -346,7 +369,7 @@ def load_posterior(
     contents, header = read_posterior_file(path)
     try:
         resolved = _resolve_prior_mean(contents.mean, prior_mean, contents.num_inputs)
-        _check_prior_mean(
+        check_prior_mean(
             resolved,
             contents.mean.constant,
             contents.train_inputs,
@@ -363,6 +386,8 @@ def load_posterior(
             mean_constant=contents.mean.constant,
             prior_mean=resolved,
             metadata=header,
+            variational_factor=contents.variational_factor,
+            variance_jitter=0.0 if contents.variational_factor is None else contents.jitter,
         )
     except (KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{Path(path)}: {error}") from None
@@ -422,29 +447,3 @@ def _single_query_prior_mean(
         return float(np.asarray(alpha_hat).reshape(1)[0]), np.reshape(beta_hat, num_inputs).tolist()
 
     return of_floats
-
-
-def _check_prior_mean(
-    prior_mean: PriorMean | None,
-    mean_constant: float,
-    train_inputs: FloatArray,
-    exported: FloatArray,
-    num_inputs: int,
-) -> None:
-    """Refuse a prior mean that does not reproduce the exported one at the training inputs."""
-    rebuilt = np.full(train_inputs.shape[0], mean_constant)
-    if prior_mean is not None:
-        z, u = train_inputs[:, :-num_inputs], train_inputs[:, -num_inputs:]
-        alpha_hat, beta_hat = (np.asarray(part, dtype=np.float64) for part in prior_mean(z))
-        if alpha_hat.shape != rebuilt.shape or beta_hat.shape != u.shape:
-            raise ValueError(
-                f"prior_mean(z (B, n)) must return alpha (B,) and beta (B, {num_inputs}), "
-                f"got {alpha_hat.shape} and {beta_hat.shape} for B={rebuilt.shape[0]}"
-            )
-        rebuilt += alpha_hat + np.einsum("ij,ij->i", beta_hat, u)
-    deviation = float(np.max(np.abs(rebuilt - exported), initial=0.0))
-    if not deviation <= 1e-8 * max(1.0, float(np.max(np.abs(exported), initial=0.0))):
-        raise ValueError(
-            f"the prior mean does not reproduce the exported one at the training inputs "
-            f"(max deviation {deviation:.3g})"
-        )

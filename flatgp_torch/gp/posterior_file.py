@@ -9,6 +9,7 @@ The archive (never pickled) holds float64 tensors
 * ``likelihood.noise`` ``(1,)``: :math:`\sigma^2`;
 * ``alpha_kernel.*``, ``beta_kernels.<j>.*``: the hyperparameters of each block kernel;
 * ``mean.constant`` ``(1,)``: the value of a ``ConstantMean``, if that is the prior mean;
+* ``variational_factor`` ``(M, M)``: only in a file of the sparse kind (below), :math:`R`;
 
 and, under the safetensors metadata key ``"flatgp_torch"``, a JSON header with the schema name
 and version, the writer's library version, ``state_dim`` ``n``, ``num_inputs`` ``m``,
@@ -18,6 +19,14 @@ and of every tensor. :func:`write_posterior_file` and :func:`read_posterior_file
 code that knows this layout; both sides go through :class:`PosteriorFile` and the typed header
 :class:`PosteriorHeader` (validated by the one schema mechanism, :mod:`flatgp_torch.schema`).
 Every problem with a file is a :class:`PosteriorFileError` naming the file.
+
+The header's ``posterior`` is ``"exact"`` (the default) or ``"sparse"``: a sparse variational
+GP (:mod:`~flatgp_torch.gp.sparse_arrays`) stores the same tensors with the ``M`` inducing points
+:math:`Z` in place of the training inputs (``num_train`` is ``M``), ``weights``
+:math:`w = L^{-\top}\mu`, ``cholesky_factor`` :math:`L L^\top = K_{ZZ} + \epsilon I` with the
+strategy's jitter :math:`\epsilon` recorded as the Cholesky jitter, ``prior_mean_train``
+:math:`m(Z)` and the lower-triangular factor :math:`R` of the whitened variational covariance
+:math:`S = R R^\top`.
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -48,6 +57,7 @@ __all__ = [
     "PosteriorFile",
     "PosteriorFileError",
     "PosteriorHeader",
+    "check_prior_mean",
     "checksum",
     "read_posterior_file",
     "write_posterior_file",
@@ -59,6 +69,7 @@ SCHEMA_NAME = "flatgp_torch.posterior"
 SCHEMA_VERSION = 1
 #: The supported prior means: ``ZeroMean``, ``ConstantMean`` and ``AffineMean``.
 MEAN_KINDS = ("zero", "constant", "affine")
+_VARIATIONAL_FACTOR = "variational_factor"
 _HEADER_KEY = "flatgp_torch"
 _MEAN_CONSTANT = "mean.constant"
 _NOISE = "likelihood.noise"
@@ -123,6 +134,7 @@ class PosteriorHeader:
     likelihood: LikelihoodHeader
     cholesky: CholeskyHeader
     user: Mapping[str, Any]
+    posterior: Literal["exact", "sparse"] = "exact"
     sha256: str = ""
 
 
@@ -162,6 +174,10 @@ class PosteriorFile:
         mean: the prior mean.
         jitter: the absolute jitter added to :math:`K + \sigma^2 I` before factorising it.
         user_metadata: the user's JSON-serialisable metadata.
+        variational_factor: ``None`` for an exact posterior; for a sparse one ``(M, M)``
+            lower-triangular :math:`R`, :math:`S = R R^\top` (the other fields as in the module
+            docstring: inducing points, :math:`w`, the factor of :math:`K_{ZZ} + \epsilon I`,
+            :math:`m(Z)`, :math:`\epsilon`).
     """
 
     train_inputs: FloatArray
@@ -175,6 +191,7 @@ class PosteriorFile:
     mean: MeanSpec
     jitter: float
     user_metadata: Mapping[str, Any]
+    variational_factor: FloatArray | None = None
 
     @property
     def state_dim(self) -> int:
@@ -208,6 +225,8 @@ def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) 
         "prior_mean_train": contents.prior_mean_train,
         _NOISE: np.array([contents.noise]),
     }
+    if contents.variational_factor is not None:
+        tensors[_VARIATIONAL_FACTOR] = contents.variational_factor
     kind = contents.mean.kind
     if kind == "constant":
         tensors[_MEAN_CONSTANT] = np.array([contents.mean.constant])
@@ -238,6 +257,7 @@ def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) 
         likelihood=LikelihoodHeader(noise=_NOISE),
         cholesky=CholeskyHeader(jitter=contents.jitter),
         user=dict(contents.user_metadata),
+        posterior="exact" if contents.variational_factor is None else "sparse",
     )
     data = to_data(header)
     data["sha256"] = checksum(data, tensors)
@@ -305,6 +325,10 @@ def _contents(header: PosteriorHeader, tensors: Mapping[str, FloatArray]) -> Pos
         "cholesky_factor": (num_train, num_train),
         "prior_mean_train": (num_train,),
     }
+    if header.posterior == "sparse":
+        expected[_VARIATIONAL_FACTOR] = (num_train, num_train)
+    elif _VARIATIONAL_FACTOR in tensors:
+        raise ValueError(f"tensor {_VARIATIONAL_FACTOR!r} in a file of the exact kind")
     for name, shape in expected.items():
         if tensors[name].shape != shape:
             raise ValueError(f"tensor {name!r} has shape {tensors[name].shape}, expected {shape}")
@@ -338,9 +362,37 @@ def _contents(header: PosteriorHeader, tensors: Mapping[str, FloatArray]) -> Pos
         mean=mean,
         jitter=header.cholesky.jitter,
         user_metadata=to_data(header.user),
+        variational_factor=tensors.get(_VARIATIONAL_FACTOR),
     )
 
 
 def _scalar(tensors: Mapping[str, FloatArray], name: str) -> float:
     """The one value of tensor ``name``."""
     return float(tensors[name].reshape(()))
+
+
+def check_prior_mean(
+    prior_mean: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None,
+    mean_constant: float,
+    train_inputs: FloatArray,
+    exported: FloatArray,
+    num_inputs: int,
+) -> None:
+    """Refuse a prior mean ``fn(z (B, n)) -> (alpha (B,), beta (B, m))`` (plus ``mean_constant``)
+    that does not reproduce the file's ``prior_mean_train`` (``exported``) at its training inputs."""
+    rebuilt = np.full(train_inputs.shape[0], mean_constant)
+    if prior_mean is not None:
+        z, u = train_inputs[:, :-num_inputs], train_inputs[:, -num_inputs:]
+        alpha_hat, beta_hat = (np.asarray(part, dtype=np.float64) for part in prior_mean(z))
+        if alpha_hat.shape != rebuilt.shape or beta_hat.shape != u.shape:
+            raise ValueError(
+                f"prior_mean(z (B, n)) must return alpha (B,) and beta (B, {num_inputs}), "
+                f"got {alpha_hat.shape} and {beta_hat.shape} for B={rebuilt.shape[0]}"
+            )
+        rebuilt += alpha_hat + np.einsum("ij,ij->i", beta_hat, u)
+    deviation = float(np.max(np.abs(rebuilt - exported), initial=0.0))
+    if not deviation <= 1e-8 * max(1.0, float(np.max(np.abs(exported), initial=0.0))):
+        raise ValueError(
+            f"the prior mean does not reproduce the exported one at the training inputs "
+            f"(max deviation {deviation:.3g})"
+        )

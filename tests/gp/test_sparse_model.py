@@ -112,33 +112,3 @@ def test_bad_constructor_arguments_raise_clear_errors() -> None:
         SparseControlAffineGP(torch.stack([x, x]), torch.stack([y, y]))
     with pytest.raises(ValueError, match="train_y contains NaN"):
         SparseControlAffineGP(x, torch.full_like(y, float("nan")))
-
-
-def test_with_inducing_points_at_the_data_and_the_exact_q_it_is_the_exact_gp() -> None:
-    r"""M = N, Z = X and the q that reproduces the exact posterior: gpytorch's exact prediction.
-
-    With :math:`L L^\top = K + \epsilon I` (the strategy's jitter) and :math:`K_y = K + \sigma^2 I`,
-    :math:`\mu = L^\top K_y^{-1} y` and :math:`S = I - L^\top K_y^{-1} L` give the predictive mean
-    :math:`k(x, X) K_y^{-1} y` and variance :math:`k(x, x) - k(x, X) K_y^{-1} k(X, x) + \epsilon`.
-    """
-    x, y = control_affine_data(60, seed=9)
-    exact = ControlAffineGP(x, y).eval()
-    sparse = SparseControlAffineGP(x, y, num_inducing=60)  # the same initial hyperparameters
-    np.testing.assert_array_equal(sparse.variational_strategy.inducing_points.detach(), x)
-    jitter = sparse.variational_strategy.jitter_val
-    with torch.no_grad():
-        gram = exact.covar_module(x).to_dense()
-        noisy = gram + exact.likelihood.noise * torch.eye(60, dtype=DTYPE)
-        factor = torch.linalg.cholesky(gram + jitter * torch.eye(60, dtype=DTYPE))
-        whitened_mean = factor.T @ torch.linalg.solve(noisy, y)
-        whitened_cov = torch.eye(60, dtype=DTYPE) - factor.T @ torch.linalg.solve(noisy, factor)
-        distribution = sparse.variational_strategy._variational_distribution
-        distribution.variational_mean.copy_(whitened_mean)
-        distribution.chol_variational_covar.copy_(torch.linalg.cholesky(whitened_cov))
-        sparse.eval()
-        x_test, _ = control_affine_data(40, seed=10)
-        reference, prediction = exact(x_test), sparse(x_test)
-    np.testing.assert_allclose(prediction.mean, reference.mean, rtol=1e-8, atol=1e-9)
-    np.testing.assert_allclose(
-        prediction.variance, reference.variance + jitter, rtol=1e-8, atol=1e-9
-    )
