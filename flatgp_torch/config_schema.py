@@ -231,6 +231,12 @@ class GpConfig:
     comparison with Adam is in ``docs/experiments.md``. Exact Cholesky is used up to
     ``max_cholesky_size`` points (default :data:`flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`).
     The fit runs on ``threads`` torch/BLAS threads.
+
+    ``inducing_points: M`` trains a :class:`~flatgp_torch.SparseControlAffineGP` with ``M``
+    learned inducing points instead (``null``: the exact GP), maximising the ELBO on minibatches
+    of ``batch_size`` rows (``null``: all rows; an exact GP has no minibatches, and L-BFGS's line
+    search needs the same loss at every trial point, so no minibatches with ``lbfgs``);
+    ``max_cholesky_size`` then bounds ``M``.
     """
 
     alpha_kernel: KernelConfig = field(default_factory=KernelConfig)
@@ -243,6 +249,24 @@ class GpConfig:
     dtype: Literal["float64", "float32"] = "float64"
     max_cholesky_size: int = field(default=MAX_CHOLESKY_SIZE, metadata=at_least(1))
     threads: int = field(default=1, metadata=at_least(1))
+    inducing_points: int | None = field(default=None, metadata=at_least(1))
+    batch_size: int | None = field(default=None, metadata=at_least(1))
+
+    def __post_init__(self) -> None:
+        if self.batch_size is not None and self.inducing_points is None:
+            raise ConfigError(
+                "batch_size", "minibatches need a sparse GP: set gp.inducing_points (null: exact)"
+            )
+        if self.batch_size is not None and self.optimizer == "lbfgs":
+            raise ConfigError(
+                "batch_size",
+                "L-BFGS needs the full-data loss: use optimizer: adam or no batch_size",
+            )
+        if self.inducing_points is not None and self.inducing_points > self.max_cholesky_size:
+            raise ConfigError(
+                "inducing_points",
+                f"{self.inducing_points} is more than max_cholesky_size={self.max_cholesky_size}",
+            )
 
 
 @dataclass(frozen=True)

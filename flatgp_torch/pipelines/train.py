@@ -7,7 +7,9 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    held out; ``training.num_points`` evenly spaced samples of the run before them train the GP.
 3. :func:`flatgp_torch.fit_gp` maximises the exact marginal likelihood of a
    :class:`~flatgp_torch.ControlAffineGP` (restarts in one batch), optionally with the
-   nominal model as prior mean, and :func:`~flatgp_torch.export_posterior` writes it.
+   nominal model as prior mean, and :func:`~flatgp_torch.export_posterior` writes it; with
+   ``gp.inducing_points`` it maximises the ELBO of a :class:`~flatgp_torch.SparseControlAffineGP`
+   on minibatches of ``gp.batch_size`` rows instead (the summary's ``fit`` then holds the ELBO).
 4. The exported (numpy) posterior is compared with the true flat input
    :math:`v = \psi(z, u)` of the plant on two sets of samples :math:`(z_i, u_i, v_i)`: the
    held-out block (``held_out``: the training reference, beyond the training data in time)
@@ -28,14 +30,16 @@ both sets).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import ExperimentConfig, KernelConfig
+from flatgp_torch.config import ExperimentConfig, GpConfig, KernelConfig
 from flatgp_torch.control.controllers import make_controller
 from flatgp_torch.control.settings import FilterSettings
 from flatgp_torch.data import TrainingData, evenly_spaced_indices
@@ -193,14 +197,13 @@ def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
 
     from flatgp_torch.gp.fit import fit_gp
     from flatgp_torch.gp.means import AffineMean
-    from flatgp_torch.gp.model import ControlAffineGP
 
     config = components.config.gp
     dtype = getattr(torch, config.dtype)
     n = components.flat_order
     train_x = torch.as_tensor(data.train_x, dtype=dtype)
     train_y = torch.as_tensor(data.train_y, dtype=dtype)
-    model = ControlAffineGP(
+    model = _model_class(config)(
         train_x,
         train_y,
         alpha_kernel=_block_kernel(config.alpha_kernel, n),
@@ -221,9 +224,22 @@ def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
                 optimizer=config.optimizer,
                 max_cholesky_size=config.max_cholesky_size,
                 progress=sys.stderr.isatty(),
+                batch_size=config.batch_size,
             )
     finally:
         torch.set_num_threads(previous_threads)
+
+
+def _model_class(config: GpConfig) -> Callable[..., Any]:
+    """``ControlAffineGP`` (``gp.inducing_points: null``) or a ``SparseControlAffineGP`` with
+    ``gp.inducing_points`` inducing points, as a constructor of ``(train_x, train_y, **blocks)``."""
+    if config.inducing_points is None:
+        from flatgp_torch.gp.model import ControlAffineGP
+
+        return ControlAffineGP
+    from flatgp_torch.gp.sparse_model import SparseControlAffineGP
+
+    return functools.partial(SparseControlAffineGP, num_inducing=config.inducing_points)
 
 
 def _hyperparameters(model: Any) -> dict[str, Any]:
@@ -300,7 +316,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
                 "reference": evaluation_reference_spec(config),
                 **checks["evaluation_reference"].summary(),
             },
-            "fit": _fit_summary(record),
+            "fit": _fit_summary(record, config.gp.inducing_points is not None),
             "hyperparameters": _hyperparameters(model),
         }
         summary["warnings"] = posterior_check_warnings(
@@ -314,16 +330,27 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
     return summary
 
 
-def _fit_summary(record: Any) -> dict[str, Any]:
-    """Final marginal log-likelihood per data point of every restart, and fit bookkeeping."""
-    return {
-        "final_mll_per_point": (-np.asarray(record.final_loss)).tolist(),
+#: Steps of a sparse fit's minibatch ELBO trace kept in the summary.
+_TRACE_POINTS = 50
+
+
+def _fit_summary(record: Any, sparse: bool) -> dict[str, Any]:
+    """Final marginal log-likelihood per data point of every restart (a sparse GP: its ELBO per
+    data point, and the best restart's minibatch ELBO trace, at most ``_TRACE_POINTS`` steps evenly
+    spaced), and fit bookkeeping."""
+    fit = {
+        f"final_{'elbo' if sparse else 'mll'}_per_point": (-np.asarray(record.final_loss)).tolist(),
         "best_restart": int(record.best),
         "batch_sizes": list(record.batch_sizes),
         "optimizer": record.optimizer,
         "jitter": float(record.jitter),
         "wall_time_s": round(float(record.wall_time_s), 3),
     }
+    if sparse:
+        trace = -np.asarray(record.loss_history)[record.best]
+        steps = np.linspace(0, len(trace) - 1, min(_TRACE_POINTS, len(trace))).round().astype(int)
+        fit["elbo_per_point_trace"] = {"step": steps.tolist(), "elbo": trace[steps].tolist()}
+    return fit
 
 
 _CHECK_TITLES = {

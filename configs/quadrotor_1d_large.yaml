@@ -1,0 +1,61 @@
+# The paper's experiment (Greeff, Hall & Schoellig, CDC 2021, section V) at scale: the 1-D quadrotor
+#   x'' = T sin(theta) - gamma x',  theta' = (u - theta) / tau,  y = x  (flat order n = 3),
+# trained on 100,000 points of an 18.7-minute run (the paper: 250 points of 5 s) by the sparse GP
+# (gp.inducing_points) and evaluated exactly like configs/quadrotor_1d.yaml.
+# Train:    python train.py configs/quadrotor_1d_large.yaml
+# Evaluate: python evaluate.py configs/quadrotor_1d_large.yaml
+# Training time, memory and accuracy against the exact GP: benchmarks/bench_sparse.py.
+system:
+  name: quadrotor_1d                       # plant registry key (section V)
+  true_params: {tau: 0.2, thrust: 10.0, drag: 0.3}     # simulated plant: tau [s], T [m/s^2], gamma [1/s]
+  nominal_params: {tau: 0.15, thrust: 7.0, drag: 0.0}  # prior model of the nominal LQR and GP mean
+sensor:
+  kind: flat_state                         # noisy entries of the flat state s = [z, v]
+  indices: [0, 1, 2]                       # position, velocity, acceleration
+  noise_std: [0.005, 0.01, 0.05]           # std per channel [m, m/s, m/s^2] (section V)
+  dropout: 0.0                             # probability that a sample is lost
+ekf:
+  process_noise: 100.0                     # intensity of the white noise driving v' in the EKF
+  smooth: true                             # RTS-smooth the training targets offline
+  nominal_input: false                     # feed the nominal flat input to the EKF prediction
+lqr:
+  Q: [20.0, 15.0, 5.0]                     # LQR state weight (diagonal, length n); also the CLF (12)
+  R: 0.1                                   # LQR input weight
+training:
+  reference: {kind: t_sin, amplitude: 0.002, omega: 1.0}  # y_ref = A t sin(w t): amplitude 0 -> 2.24 m
+  duration: 1120.0                         # [s]: 1008 s of training data + 112 s held out
+  control_dt: 0.01                         # control and sensor period [s]
+  sim_dt: 0.001                            # RK4 step of the plant [s]
+  num_points: 100000                       # GP training points, evenly spaced before the held-out block
+  held_out_fraction: 0.1                   # last share of the run held out to measure the GP
+  seed: 0                                  # sensor noise and GP initialisation seed
+gp:
+  alpha_kernel: {kind: rbf, ard: true}     # k_alpha of kernel (10): ScaleKernel(RBF(ARD))
+  beta_kernel: {kind: rbf, ard: true}      # k_beta of kernel (10)
+  nominal_mean: true                       # prior mean alpha_hat + beta_hat u: the GP learns the residual
+  inducing_points: 256                     # sparse GP: M learned inducing points in (z, u) (null: exact)
+  batch_size: 1024                         # ELBO minibatch rows per Adam step
+  iterations: 3000                         # Adam steps of the ELBO fit
+  lr: 0.01                                 # Adam step size
+  restarts: 1                              # one fit (restarts of a sparse GP run one after the other)
+  optimizer: adam                          # minibatch ELBO: no line search
+  dtype: float64                           # training precision
+  threads: 1                               # torch/BLAS threads of the fit
+controllers:                               # the paper's comparison (Figure 2), in report order
+  - {name: nominal_lqr}
+  - {name: closed_form}
+  - {name: constrained_qp}
+  - {name: robust_lqr}
+  - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}   # filter (17), Theorem 2
+  - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}, seeds: [0]}  # timing only
+evaluation:
+  scenarios:
+    - {kind: t_sin, amplitude: 0.2, omegas: [0.3, 0.5, 0.7, 0.9]}  # y_ref = A t sin(w t) (Figure 2)
+  input_bounds: [null, [-0.2617993877991494, 0.2617993877991494]]  # pitch command [rad]: none, +-15 deg
+  duration: 10.0                           # length of each closed-loop run [s]
+  control_dt: 0.01                         # control and sensor period [s]
+  sim_dt: 0.001                            # RK4 step of the plant [s]
+  seeds: [0, 1, 2]                         # sensor-noise seeds of the EKF runs
+  state_feedback: [ekf, "true"]            # EKF in the loop, and the true flat state (paper)
+output:
+  runs_root: runs                          # directory of the run directories
