@@ -35,8 +35,8 @@ gp:
   nominal_mean: true                       # prior mean alpha_hat + beta_hat u: the GP learns the residual
   inducing_points: 256                     # sparse GP: M learned inducing points in (z, u) (null: exact)
   batch_size: 1024                         # ELBO minibatch rows per Adam step
-  iterations: 3000                         # Adam steps of the ELBO fit
-  lr: 0.01                                 # Adam step size
+  iterations: 1500                         # Adam steps of the ELBO fit (converged: bench_sparse.py)
+  lr: 0.02                                 # Adam step size
   restarts: 1                              # one fit (restarts of a sparse GP run one after the other)
   optimizer: adam                          # minibatch ELBO: no line search
   dtype: float64                           # training precision

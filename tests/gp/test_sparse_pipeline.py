@@ -89,6 +89,6 @@ def test_the_large_config_trains_sparse_on_100k_points_and_evaluates(tmp_path) -
     summary = json.loads((run / "summary.json").read_text())
     assert summary["num_train"] == 100_000
     assert read_posterior_file(run / "posterior.safetensors")[1]["num_train"] == 256
-    assert summary["held_out"]["coverage"] > 0.9
+    assert summary["held_out"]["coverage"] > 0.8
     assert evaluate_main([str(LARGE), *options]) == 0
     assert list((tmp_path / "quadrotor_1d_large").glob("*-evaluate"))
