@@ -243,9 +243,12 @@ def _model_class(config: GpConfig) -> Callable[..., Any]:
 
 
 def _hyperparameters(model: Any) -> dict[str, Any]:
-    """The learned hyperparameters, constrained (actual) values, by parameter name."""
+    """The learned hyperparameters, constrained (actual) values, by parameter name (without a
+    sparse GP's inducing points and variational distribution: they are in the posterior file)."""
     values = {}
     for name, raw, constraint in model.named_parameters_and_constraints():
+        if name.startswith("variational_strategy."):
+            continue
         value = constraint.transform(raw) if constraint is not None else raw
         values[name.replace("raw_", "")] = value.detach().cpu().double().numpy().tolist()
     return values

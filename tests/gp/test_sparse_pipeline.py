@@ -47,6 +47,9 @@ def test_a_sparse_training_run_exports_a_sparse_posterior_and_reports_its_elbo(t
     assert np.isfinite(trace["elbo"]).all() and np.mean(trace["elbo"][-5:]) > trace["elbo"][0]
     for check in ("held_out", "evaluation_reference"):
         assert 0.0 <= summary[check]["coverage"] <= 1.0 and summary[check]["rmse"] > 0
+    assert summary["hyperparameters"] and not any(
+        name.startswith("variational_strategy") for name in summary["hyperparameters"]
+    )
     contents, header = read_posterior_file(run / "posterior.safetensors")
     assert header["posterior"] == "sparse" and contents.num_train == 16
     posterior = load_posterior(run / "posterior.safetensors")
