@@ -335,13 +335,15 @@ def main() -> None:
     args = parser.parse_args()
     parts = args.part or ["per-step", "training", "accuracy"]
     torch.set_num_threads(1)
+    runs = {
+        "per-step": lambda: per_step(args.exact_sizes, args.inducing, args.repeats),
+        "training": lambda: training(args.train_sizes),
+        "accuracy": lambda: accuracy(256),
+    }
     with threadpool_limits(limits=1):
-        if "per-step" in parts:
-            per_step(args.exact_sizes, args.inducing, args.repeats)
-        if "training" in parts:
-            training(args.train_sizes)
-        if "accuracy" in parts:
-            accuracy(256)
+        for part in parts:
+            print(f"\n[{part}] load average (1, 5, 15 min) at start: {os.getloadavg()}")
+            runs[part]()
 
 
 if __name__ == "__main__":
