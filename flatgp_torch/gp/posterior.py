@@ -183,7 +183,7 @@ class AffinePosterior:
 
     @property
     def num_train(self) -> int:
-        """``N``, the number of training points."""
+        """``N``, the number of training points (of inducing points, for a sparse posterior)."""
         return self._weights.shape[0]
 
     @property
