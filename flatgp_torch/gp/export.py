@@ -37,6 +37,8 @@ from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.gp.kernels import ControlAffineKernel
 from flatgp_torch.gp.multi_output_file import write_multi_output_file
 from flatgp_torch.gp.posterior_file import PosteriorFile, write_posterior_file
+from flatgp_torch.gp.sparse_export import export_sparse_posterior
+from flatgp_torch.gp.sparse_model import SparseControlAffineGP
 
 __all__ = ["export_posterior", "posterior_contents"]
 
@@ -45,7 +47,7 @@ _JITTERS = (1e-10, 1e-9, 1e-8, 1e-7, 1e-6)
 
 
 def export_posterior(
-    model: ExactGP | Sequence[ExactGP],
+    model: ExactGP | SparseControlAffineGP | Sequence[ExactGP],
     path: str | os.PathLike[str],
     *,
     metadata: Mapping[str, Any] | None = None,
@@ -65,8 +67,11 @@ def export_posterior(
     :math:`10^{-10}, \dots, 10^{-6}` times the mean diagonal is added, and the one used is
     recorded under ``"cholesky"`` in the metadata) and :math:`a = (K + \sigma^2 I)^{-1}(y - m(X))`
     is solved with it. No conjugate gradients, whatever ``gpytorch.settings`` say.
+    A :class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP` is written as a sparse posterior
+    by :func:`~flatgp_torch.gp.sparse_export.export_sparse_posterior` (``max_cholesky_size`` then
+    bounds its :math:`M` inducing points).
 
-    :param model: a non-batched ``ExactGP`` whose ``covar_module`` is a
+    :param model: a :class:`~flatgp_torch.gp.sparse_model.SparseControlAffineGP`, or a non-batched ``ExactGP`` whose ``covar_module`` is a
         :class:`~flatgp_torch.ControlAffineKernel` with supported block kernels (RBF, Matern
         1/2, 3/2, 5/2, each bare or in a ``ScaleKernel``, ARD or not), a ``GaussianLikelihood``
         and a ``ZeroMean``, ``ConstantMean`` or :class:`~flatgp_torch.AffineMean`.
@@ -77,11 +82,11 @@ def export_posterior(
         config passes ``gp.max_cholesky_size``); larger models are refused rather than approximated.
     :returns: ``path`` as a :class:`~pathlib.Path`.
     """
-    user_metadata = dict(metadata or {})
-    try:
-        json.dumps(user_metadata, allow_nan=False)
-    except (TypeError, ValueError) as error:
-        raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
+    user_metadata = _json_metadata(metadata)
+    if isinstance(model, SparseControlAffineGP):
+        return export_sparse_posterior(
+            model, path, user_metadata=user_metadata, max_cholesky_size=max_cholesky_size
+        )
     outputs = list(model) if isinstance(model, Sequence) else [model]
     if len(outputs) == 1:
         contents = posterior_contents(outputs[0], user_metadata, max_cholesky_size)
@@ -179,3 +184,13 @@ def _cholesky_with_jitter(matrix: torch.Tensor) -> tuple[torch.Tensor, float]:
         f"K + sigma^2 I (N={matrix.shape[0]}) is not positive definite even with jitter "
         f"{tried[-1]:.3g} (tried {', '.join(f'{t:.3g}' for t in tried)})"
     )
+
+
+def _json_metadata(metadata: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``metadata`` as a dict, refused (TypeError) unless it is JSON-serialisable without NaN."""
+    user_metadata = dict(metadata or {})
+    try:
+        json.dumps(user_metadata, allow_nan=False)
+    except (TypeError, ValueError) as error:
+        raise TypeError(f"metadata must be JSON-serialisable: {error}") from None
+    return user_metadata
