@@ -38,7 +38,8 @@ if TYPE_CHECKING:
     from flatgp_torch.gp.kernels import ControlAffineKernel
     from flatgp_torch.gp.means import AffineMean
     from flatgp_torch.gp.model import ControlAffineGP
-    from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+    from flatgp_torch.gp.multi_output_posterior import load_posterior
+    from flatgp_torch.gp.posterior import AffinePosterior
     from flatgp_torch.gp.sparse_model import SparseControlAffineGP
     from flatgp_torch.simulation import Rollout, simulate, simulate_batch
 
@@ -51,7 +52,7 @@ _EXPORTS: dict[str, str] = {
     "fit_gp": "flatgp_torch.gp.fit",
     "FitRecord": "flatgp_torch.gp.fit",
     "export_posterior": "flatgp_torch.gp.export",
-    "load_posterior": "flatgp_torch.gp.posterior",
+    "load_posterior": "flatgp_torch.gp.multi_output_posterior",
     "AffinePosterior": "flatgp_torch.gp.posterior",
     "FlatStateEKF": "flatgp_torch.estimation",
     "simulate": "flatgp_torch.simulation",

@@ -42,6 +42,8 @@ RUNTIME = (
     "flatgp_torch.gp.posterior_file",
     "flatgp_torch.gp.posterior",
     "flatgp_torch.gp.inverse_posterior",
+    "flatgp_torch.gp.multi_output_file",
+    "flatgp_torch.gp.multi_output_posterior",
 )
 # Modules outside flatgp_torch.gp that may import torch or the GP training modules.
 TRAINING_OUTSIDE_GP = ("flatgp_torch.pipelines.train",)
