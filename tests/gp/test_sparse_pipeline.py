@@ -85,7 +85,7 @@ def test_bad_sparse_settings_are_one_line_errors_and_write_nothing(
 
 @pytest.mark.slow
 def test_the_large_config_trains_sparse_on_100k_points_and_evaluates(tmp_path) -> None:
-    """``configs/quadrotor_1d_large.yaml`` as a user runs it (about ten minutes)."""
+    """``configs/quadrotor_1d_large.yaml`` as a user runs it: collect 112k samples, fit, evaluate."""
     options = ["--set", f"output.runs_root={tmp_path}"]
     assert train_main([str(LARGE), *options]) == 0
     (run,) = (tmp_path / "quadrotor_1d_large").glob("*-train")
