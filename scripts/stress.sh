@@ -9,5 +9,5 @@ unset CI
 export FLATGP_STRESS_EXAMPLES="$examples"
 files=$(grep -rl "@given" tests)
 echo "stress: ${examples} randomised examples per property test in: ${files//$'\n'/ }"
-exec .venv/bin/python -m pytest -q -p no:cacheprovider $files -k "not slow" "$@" \
+exec .venv/bin/python -m pytest -v -p no:cacheprovider $files -k "not slow" "$@" \
   -o addopts="-m 'not slow'" --hypothesis-show-statistics

@@ -153,11 +153,15 @@ class StationaryKernel:
         if outputscale.shape != (1,):
             raise ValueError(f"{spec['outputscale']} must have shape (1,), got {outputscale.shape}")
         dims = spec["active_dims"]
+        if dims is not None and not all(
+            isinstance(d, int) and not isinstance(d, bool) for d in dims
+        ):
+            raise ValueError(f"active_dims must be a list of integers, got {dims!r}")
         return cls(
             profile=spec["profile"],
             lengthscale=np.asarray(tensors[spec["lengthscale"]], dtype=np.float64),
             outputscale=float(outputscale[0]),
-            active_dims=None if dims is None else tuple(int(d) for d in dims),
+            active_dims=None if dims is None else tuple(dims),
         )
 
 

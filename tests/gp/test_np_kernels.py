@@ -29,3 +29,14 @@ def test_stationary_kernel_rejects_bad_hyperparameters():
         np_kernels.StationaryKernel("rbf", np.array([1.0, -1.0]), 1.0, None)
     with pytest.raises(ValueError, match="outputscale must be finite and > 0"):
         np_kernels.StationaryKernel("rbf", np.ones(1), 0.0, None)
+
+
+@pytest.mark.parametrize("dims", [[float("inf")], [0.5], [True], ["0"]])
+def test_from_spec_refuses_active_dims_that_are_not_integers(dims):
+    """A tampered (re-signed) posterior header with ``active_dims: [inf]`` raised OverflowError
+    (found by the stress run of the posterior-file fuzz test); it must be a ValueError."""
+    kernel = np_kernels.StationaryKernel("rbf", np.ones(2), 1.0, (0, 1))
+    spec, tensors = kernel.to_spec("k")
+    with pytest.raises(ValueError, match="active_dims must be a list of integers"):
+        np_kernels.StationaryKernel.from_spec({**spec, "active_dims": dims}, tensors)
+    assert np_kernels.StationaryKernel.from_spec(spec, tensors).active_dims == (0, 1)
