@@ -28,6 +28,7 @@ training:
   num_points: 250                          # GP training points, evenly spaced before the held-out block
   held_out_fraction: 0.2                   # last share of the run held out to measure the GP
   seed: 0                                  # sensor noise and GP initialisation seed
+  targets: [ekf, exact]                    # posteriors: EKF estimates (main), simulator truth (paper)
 gp:
   alpha_kernel: {kind: rbf, ard: true}     # k_alpha of kernel (10): ScaleKernel(RBF(ARD))
   beta_kernel: {kind: rbf, ard: true}      # k_beta of kernel (10)
@@ -41,10 +42,12 @@ gp:
 controllers:                               # the paper's comparison (Figure 2), in report order
   - {name: nominal_lqr}
   - {name: closed_form}
-  - {name: constrained_qp}
-  - {name: robust_lqr}
-  - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}   # filter (17), Theorem 2
-  - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}, seeds: [0]}  # timing only
+  - {name: constrained_qp, params: {method: exact}}                        # fast path
+  - {name: constrained_qp, label: constrained_qp_clarabel, params: {method: clarabel}}  # as timed in the paper
+  - {name: robust_lqr, params: {delta: 0.05, max_bound: 100.0}}           # [5]: inverse GP, ratio bound
+  - {name: robust_lqr_exact}                                               # our exact-bound variant of [5]
+  - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}      # filter (17), fast path
+  - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}}  # as timed in the paper
 evaluation:
   scenarios:
     - {kind: t_sin, amplitude: 0.2, omegas: [0.3, 0.5, 0.7, 0.9]}  # y_ref = A t sin(w t) (Figure 2)

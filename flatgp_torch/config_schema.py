@@ -141,6 +141,12 @@ class TrainingConfig:
     after the first). The last :attr:`num_held_out` of them, a contiguous block at the end of
     the run, are held out to measure the GP's accuracy away from its data; ``num_points``
     evenly spaced samples of the run before that block train the GP.
+
+    ``targets`` lists the training sets fitted, one posterior each: ``ekf`` (the EKF/RTS
+    estimates of the flat state and flat input from the noisy sensors) and ``exact`` (the
+    simulator's true flat state and flat input, no sensor: the paper's idealised setting). The
+    first is the run's main posterior; evaluation feeds the ``true`` panel the ``exact``
+    posterior and the ``ekf`` panel the ``ekf`` one when the run has them.
     """
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -150,6 +156,7 @@ class TrainingConfig:
     num_points: int = field(default=250, metadata=at_least(2))
     held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
     seed: int = field(default=0, metadata=_SEED)
+    targets: tuple[Literal["ekf", "exact"], ...] = field(default=("ekf",), metadata=_DISTINCT)
 
     @property
     def num_samples(self) -> int:

@@ -18,6 +18,10 @@ and of every tensor. :func:`write_posterior_file` and :func:`read_posterior_file
 code that knows this layout; both sides go through :class:`PosteriorFile` and the typed header
 :class:`PosteriorHeader` (validated by the one schema mechanism, :mod:`flatgp_torch.schema`).
 Every problem with a file is a :class:`PosteriorFileError` naming the file.
+
+**Second kind**, the inverse GP of [5] (``kind`` ``"inverse_gp"``, :class:`InverseHeader`): the
+float64 :data:`INVERSE_ARRAYS` (inputs laid out :math:`[z, v]`, target
+:math:`\hat\psi(z, u) - v`), the arguments of ``InversePosterior``; same checksum and checks.
 """
 
 from __future__ import annotations
@@ -41,15 +45,20 @@ from flatgp_torch.gp.np_kernels import StationaryKernel
 from flatgp_torch.schema import NON_EMPTY, NON_NEGATIVE, SchemaError, at_least, build, to_data
 
 __all__ = [
+    "INVERSE_ARRAYS",
+    "INVERSE_SCHEMA_NAME",
     "MEAN_KINDS",
     "SCHEMA_NAME",
     "SCHEMA_VERSION",
+    "InverseHeader",
     "MeanSpec",
     "PosteriorFile",
     "PosteriorFileError",
     "PosteriorHeader",
     "checksum",
+    "read_inverse_posterior_file",
     "read_posterior_file",
+    "write_inverse_posterior_file",
     "write_posterior_file",
 ]
 
@@ -57,6 +66,17 @@ FloatArray = NDArray[np.float64]
 
 SCHEMA_NAME = "flatgp_torch.posterior"
 SCHEMA_VERSION = 1
+INVERSE_SCHEMA_NAME = "flatgp_torch.inverse_posterior"
+#: The tensors of an inverse-GP file, in the argument order of ``InversePosterior``.
+INVERSE_ARRAYS = (
+    "train_inputs",
+    "weights",
+    "cholesky",
+    "lengthscale",
+    "outputscale",
+    "mean_constant",
+    "noise_variance",
+)
 #: The supported prior means: ``ZeroMean``, ``ConstantMean`` and ``AffineMean``.
 MEAN_KINDS = ("zero", "constant", "affine")
 _HEADER_KEY = "flatgp_torch"
@@ -239,10 +259,15 @@ def write_posterior_file(path: str | os.PathLike[str], contents: PosteriorFile) 
         cholesky=CholeskyHeader(jitter=contents.jitter),
         user=dict(contents.user_metadata),
     )
+    return _save(path, header, tensors)
+
+
+def _save(path: str | os.PathLike[str], header: Any, tensors: Mapping[str, FloatArray]) -> Path:
+    """Write ``tensors`` with the checksummed JSON ``header`` atomically; return the path."""
     data = to_data(header)
     data["sha256"] = checksum(data, tensors)
     with atomic_path(path) as tmp:
-        safetensors.numpy.save_file(tensors, tmp, metadata={_HEADER_KEY: json.dumps(data)})
+        safetensors.numpy.save_file(dict(tensors), tmp, metadata={_HEADER_KEY: json.dumps(data)})
     return Path(path)
 
 
@@ -254,8 +279,18 @@ def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, di
         schema version, fails its SHA-256 checksum, or has inconsistent shapes or specs.
     """
     file = Path(path)
+    raw, tensors = _read_checked(file, SCHEMA_NAME)
+    try:
+        return _contents(build(PosteriorHeader, raw, "header"), tensors), raw
+    except (KeyError, TypeError, ValueError) as error:
+        raise PosteriorFileError(f"{file}: {error}") from None
+
+
+def _read_checked(file: Path, schema: str) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+    """The JSON header (schema name and version checked) and the tensors of ``file``, whose
+    SHA-256 checksum must match."""
     data = file.read_bytes()
-    raw = _read_header(data, file)
+    raw = _read_header(data, file, schema)
     try:
         tensors = safetensors.numpy.load(data)
     except SafetensorError as error:
@@ -264,15 +299,12 @@ def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, di
         raise PosteriorFileError(
             f"{file}: SHA-256 checksum mismatch, the file was modified or corrupted"
         )
-    try:
-        return _contents(build(PosteriorHeader, raw, "header"), tensors), raw
-    except (KeyError, TypeError, ValueError) as error:
-        raise PosteriorFileError(f"{file}: {error}") from None
+    return raw, tensors
 
 
-def _read_header(data: bytes, file: Path) -> dict[str, Any]:
-    """The flatgp_torch JSON header of safetensors ``data``, with its schema name and version
-    checked (the rest is checked by :class:`PosteriorHeader`)."""
+def _read_header(data: bytes, file: Path, schema: str) -> dict[str, Any]:
+    """The flatgp_torch JSON header of safetensors ``data``, with its schema name (``schema``)
+    and version checked (the rest is checked by the schema's header dataclass)."""
     size = int.from_bytes(data[:8], "little") if len(data) >= 8 else -1
     if size < 0 or 8 + size > len(data):
         raise PosteriorFileError(
@@ -284,9 +316,9 @@ def _read_header(data: bytes, file: Path) -> dict[str, Any]:
         raise PosteriorFileError(
             f"{file}: not a flatgp_torch posterior file (no {_HEADER_KEY!r} header)"
         ) from None
-    if not isinstance(header, dict) or header.get("schema") != SCHEMA_NAME:
+    if not isinstance(header, dict) or header.get("schema") != schema:
         raise PosteriorFileError(
-            f"{file}: not a flatgp_torch posterior file (schema is not {SCHEMA_NAME!r})"
+            f"{file}: not a flatgp_torch posterior file (schema is not {schema!r})"
         )
     if header.get("schema_version") != SCHEMA_VERSION:
         raise PosteriorFileError(
@@ -344,3 +376,74 @@ def _contents(header: PosteriorHeader, tensors: Mapping[str, FloatArray]) -> Pos
 def _scalar(tensors: Mapping[str, FloatArray], name: str) -> float:
     """The one value of tensor ``name``."""
     return float(tensors[name].reshape(()))
+
+
+@dataclass(frozen=True)
+class InverseHeader:
+    """The JSON header of an inverse-GP file; ``user``: provenance (system, targets, seed)."""
+
+    schema: str
+    schema_version: int
+    library_version: str
+    state_dim: int = field(metadata=at_least(1))
+    num_train: int = field(metadata=at_least(1))
+    user: Mapping[str, Any]
+    kind: Literal["inverse_gp"] = "inverse_gp"
+    kernel: Literal["rbf_ard"] = "rbf_ard"
+    input_layout: tuple[str, str] = ("z", "v")
+    target: Literal["psi_hat(z, u) - v"] = "psi_hat(z, u) - v"
+    sha256: str = ""
+
+
+def _inverse_shapes(n: int, num_train: int) -> dict[str, tuple[int, ...]]:
+    sizes = {"train_inputs": (num_train, n + 1), "cholesky": (num_train, num_train)}
+    return {**sizes, "weights": (num_train,), "lengthscale": (n + 1,)} | dict.fromkeys(
+        INVERSE_ARRAYS[4:], ()
+    )
+
+
+def write_inverse_posterior_file(
+    path: str | os.PathLike[str],
+    arrays: Mapping[str, Any],
+    metadata: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write the :data:`INVERSE_ARRAYS` of an inverse GP atomically; return the path."""
+    tensors = {
+        name: np.ascontiguousarray(arrays[name], dtype=np.float64) for name in INVERSE_ARRAYS
+    }
+    num_train, width = tensors["train_inputs"].shape
+    header = InverseHeader(
+        schema=INVERSE_SCHEMA_NAME,
+        schema_version=SCHEMA_VERSION,
+        library_version=__version__,
+        state_dim=width - 1,
+        num_train=num_train,
+        user=dict(metadata or {}),
+    )
+    return _save(path, header, tensors)
+
+
+def read_inverse_posterior_file(
+    path: str | os.PathLike[str],
+) -> tuple[dict[str, FloatArray], InverseHeader]:
+    """The checked :data:`INVERSE_ARRAYS` (keyword arguments of ``InversePosterior``) and the
+    header of a file of :func:`write_inverse_posterior_file` (numpy only).
+
+    :raises PosteriorFileError: naming the file, as :func:`read_posterior_file`.
+    """
+    file = Path(path)
+    raw, tensors = _read_checked(file, INVERSE_SCHEMA_NAME)
+    try:
+        header = build(InverseHeader, raw, "header")
+        expected = _inverse_shapes(header.state_dim, header.num_train)
+        if set(tensors) != set(expected):
+            raise ValueError(f"tensors {sorted(tensors)}, expected {sorted(expected)}")
+        for name, shape in expected.items():
+            tensor = tensors[name]
+            if tensor.shape != shape or tensor.dtype != np.float64:
+                raise ValueError(f"tensor {name!r} must be float64 of shape {shape}")
+            if not np.all(np.isfinite(tensor)):
+                raise ValueError(f"tensor {name!r} must be finite")
+    except (KeyError, TypeError, ValueError) as error:
+        raise PosteriorFileError(f"{file}: {error}") from None
+    return {name: tensors[name] for name in INVERSE_ARRAYS}, header

@@ -31,6 +31,7 @@ kept for diagnostics only. ``num_points`` samples are kept, evenly spaced in tim
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -43,7 +44,10 @@ from flatgp_torch.estimation import FlatEstimate, rts_smooth
 from flatgp_torch.pipelines.components import Components, reference_from_config
 from flatgp_torch.simulation import simulate
 
-__all__ = ["collect_training_data", "estimation_rmse"]
+__all__ = ["TARGETS", "collect_training_data", "estimation_rmse", "with_targets"]
+
+#: The training sets of ``training.targets``: the estimates, or the simulator's truth.
+TARGETS = ("ekf", "exact")
 
 
 def estimation_rmse(
@@ -166,3 +170,19 @@ def collect_training_data(
         rmse=rmse,
         provenance=provenance,
     )
+
+
+def with_targets(data: TrainingData, targets: str) -> TrainingData:
+    r"""The training set of ``targets`` (:data:`TARGETS`) from a collected run.
+
+    ``ekf``: ``data`` as collected, :math:`(\hat z_k, u_{k-1}) \to \hat v_k`. ``exact``: the
+    simulator's true flat state and flat input at the same samples,
+    :math:`(z(t_k), u_{k-1}) \to \psi(z(t_k), u_{k-1})` (no sensor, no EKF: the paper's
+    idealised training data); ``provenance["targets"]`` records which.
+    """
+    if targets not in TARGETS:
+        raise ValueError(f"targets must be one of {list(TARGETS)}, got {targets!r}")
+    provenance = {**data.provenance, "targets": targets}
+    if targets == "ekf":
+        return dataclasses.replace(data, provenance=provenance)
+    return dataclasses.replace(data, z=data.z_true, v=data.v_true, provenance=provenance)

@@ -46,6 +46,7 @@ from flatgp_torch.pipelines.memory import (
     estimate_memory,
 )
 from flatgp_torch.pipelines.provenance import experiment_metadata
+from flatgp_torch.pipelines.run_posteriors import PanelModels, PosteriorSet
 from flatgp_torch.pipelines.run_warnings import evaluation_warnings
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
 from flatgp_torch.simulation import Rollout, simulate_batch
@@ -74,10 +75,23 @@ class EvaluationSetup:
     posterior_path: Path
     training_summary: dict[str, Any]
     notes: tuple[str, ...] = ()
+    posteriors: PosteriorSet | None = None
 
     @property
     def input_files(self) -> tuple[Path, ...]:
-        return (self.posterior_path, self.posterior_path.parent / SUMMARY_FILE)
+        models = self.posteriors.by_targets.values() if self.posteriors else ()
+        siblings = [p for m in models for p in (m.path, m.inverse_path) if p is not None]
+        return tuple(
+            dict.fromkeys(
+                [self.posterior_path, self.posterior_path.parent / SUMMARY_FILE, *siblings]
+            )
+        )
+
+    def models(self, state_feedback: str) -> PanelModels:
+        """The posterior(s) of a state-feedback panel (:mod:`~flatgp_torch.pipelines.run_posteriors`)."""
+        if self.posteriors is None:
+            return PanelModels("unknown", self.posterior_path, self.posterior)
+        return self.posteriors.for_panel(state_feedback)
 
 
 @dataclass(frozen=True)
@@ -109,6 +123,7 @@ def prepare_evaluation(
     """
     components = build_components(config)
     notes: list[str] = []
+    pinned = posterior_path is not None
     if posterior_path is None:
         run = latest_run(
             config.output.runs_root,
@@ -142,21 +157,23 @@ def prepare_evaluation(
             f"posterior {str(path)!r} has flat-state dimension {posterior.state_dim},"
             f" but system {name!r} has flat order {components.flat_order}"
         )
-    diagnostics = [  # validates names and parameters; one step measures the diagnostics
-        _first_step_diagnostics(components, index, posterior)
-        for index in range(len(config.controllers))
-    ]
-    _check_memory(config, components, max(diagnostics_bytes(d) for d in diagnostics))
     try:
         summary = json.loads((path.parent / SUMMARY_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         summary = {}
-    return EvaluationSetup(components, posterior, path, summary, tuple(notes))
+    posteriors = PosteriorSet.of_run(path, posterior, summary, pinned=pinned)
+    diagnostics = [  # validates names and parameters; one step measures the diagnostics
+        _first_step_diagnostics(
+            components, index, posteriors.for_panel(feedback).model_for(entry.name)
+        )
+        for index, entry in enumerate(config.controllers)
+        for feedback in config.evaluation.state_feedback
+    ]
+    _check_memory(config, components, max(diagnostics_bytes(d) for d in diagnostics))
+    return EvaluationSetup(components, posterior, path, summary, tuple(notes), posteriors)
 
 
-def _first_step_diagnostics(
-    components: Components, index: int, posterior: AffinePosterior
-) -> dict[str, Any]:
+def _first_step_diagnostics(components: Components, index: int, posterior: Any) -> dict[str, Any]:
     """The diagnostics of controller ``index`` at ``t = 0`` on the reference's own state."""
     scenario = components.config.evaluation.scenarios[0]
     spec = {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": scenario.omegas[0]}
@@ -314,8 +331,16 @@ def _simulate_batch(setup: EvaluationSetup, specs: list[RolloutSpec]) -> list[Ro
     components = setup.components
     evaluation = components.config.evaluation
     with_ekf = specs[0].state_feedback == "ekf"
+    models = setup.models(specs[0].state_feedback)
     bank = ControllerBank(
-        [components.controller(s.controller_index, setup.posterior, s.bounds) for s in specs]
+        [
+            components.controller(
+                s.controller_index,
+                models.model_for(components.config.controllers[s.controller_index].name),
+                s.bounds,
+            )
+            for s in specs
+        ]
     )
     references = [
         reference_from_config(
@@ -365,6 +390,10 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "config": config.output.name,
         "config_hash": run.manifest.get("config_hash"),
         "posterior": str(setup.posterior_path),
+        "models": [
+            {"panel": feedback, **setup.models(feedback).describe()}
+            for feedback in config.evaluation.state_feedback
+        ],
         "rollouts": len(specs),
         "rollout_seconds": round(run.timings["rollouts"], 2),
         "training": setup.training_summary,

@@ -40,9 +40,16 @@ from flatgp_torch.control.controllers import make_controller
 from flatgp_torch.data import TrainingData, evenly_spaced_indices
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.posterior import load_posterior
-from flatgp_torch.pipelines.collect import collect_training_data
+from flatgp_torch.gp.posterior_file import write_inverse_posterior_file
+from flatgp_torch.pipelines.collect import collect_training_data, with_targets
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.pipelines.provenance import experiment_block
+from flatgp_torch.pipelines.inverse_check import inverse_check
+from flatgp_torch.pipelines.run_posteriors import (
+    load_inverse_posterior,
+    posterior_manifest,
+    posterior_metadata,
+    uses_inverse_gp,
+)
 from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
 from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
 from flatgp_torch.simulation import Rollout, simulate
@@ -194,7 +201,6 @@ def _beta_half(config: ExperimentConfig) -> float:
 def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
     import torch
 
-    from flatgp_torch.gp.fit import fit_gp
     from flatgp_torch.gp.means import AffineMean
     from flatgp_torch.gp.model import ControlAffineGP
 
@@ -211,6 +217,16 @@ def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
         mean_module=AffineMean.from_system(components.nominal) if config.nominal_mean else None,
     )
     model.initialise_from_data()
+    return _with_threads(components, model)
+
+
+def _with_threads(components: Components, model: Any) -> tuple[Any, Any]:
+    """:func:`~flatgp_torch.fit_gp` of ``model`` with the config's optimiser and thread count."""
+    import torch
+
+    from flatgp_torch.gp.fit import fit_gp
+
+    config = components.config.gp
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
@@ -243,6 +259,8 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
     components = setup.components
     config = components.config
     training = config.training
+    targets = training.targets
+    inverse_needed = uses_inverse_gp(config)
     with run.stage("collect"):
         full = collect_training_data(
             components, metadata={"config_hash": run.manifest.get("config_hash")}
@@ -253,68 +271,99 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         data = _subset(full, train_index)
         held_out = _subset(full, held_out_index)
         data.save(run.file(DATASET_FILE))
+    fitted: dict[str, tuple[Any, Any, Any]] = {}
     with run.stage("fit"):
-        model, record = _fit(components, data)
+        for name in targets:
+            chosen = with_targets(data, name)
+            model, record = _fit(components, chosen)
+            inverse = _fit_inverse(components, chosen) if inverse_needed else None
+            fitted[name] = (model, record, inverse)
+    manifest = posterior_manifest(targets, inverse_needed)
     with run.stage("export"):
         from flatgp_torch.gp.export import export_posterior
+        from flatgp_torch.gp.inverse_model import inverse_posterior_arrays
 
-        posterior_path = export_posterior(
-            model,
-            run.file(POSTERIOR_FILE),
-            max_cholesky_size=config.gp.max_cholesky_size,
-            metadata=experiment_block(
-                config.system.name,
-                components.plant,
-                components.nominal,
-                run.manifest.get("config_hash"),
-            ),
-        )
+        for name, (model, _, inverse) in fitted.items():
+            metadata = posterior_metadata(components, run.manifest.get("config_hash"), name)
+            export_posterior(
+                model,
+                run.file(manifest[name]["forward"]),
+                max_cholesky_size=config.gp.max_cholesky_size,
+                metadata=metadata,
+            )
+            if inverse is not None:
+                write_inverse_posterior_file(
+                    run.file(manifest[name]["inverse"]), inverse_posterior_arrays(inverse), metadata
+                )
     with run.stage("validate"), threadpool_limits(limits=1):
-        posterior = load_posterior(posterior_path)
         beta_half = _beta_half(config)
         rollout = evaluation_reference_rollout(components)
-        checks = {
-            "held_out": PosteriorCheck.of(
-                posterior,
-                components.nominal,
-                held_out.t,
-                held_out.z_true,
-                held_out.u,
-                held_out.v_true,
-                beta_half,
-            ),
-            "evaluation_reference": PosteriorCheck.of(
-                posterior,
-                components.nominal,
-                rollout.t,
-                rollout.z_true,
-                rollout.u,
-                rollout.v_true,
-                beta_half,
-            ),
+        samples = {
+            "held_out": (held_out.t, held_out.z_true, held_out.u, held_out.v_true),
+            "evaluation_reference": (rollout.t, rollout.z_true, rollout.u, rollout.v_true),
         }
+        by_targets: dict[str, dict[str, Any]] = {}
+        all_checks: dict[str, dict[str, PosteriorCheck]] = {}
+        for name in targets:
+            posterior = load_posterior(run.file(manifest[name]["forward"]))
+            checks = {
+                key: PosteriorCheck.of(posterior, components.nominal, *arrays, beta_half)
+                for key, arrays in samples.items()
+            }
+            all_checks[name] = checks
+            model, record, _ = fitted[name]
+            by_targets[name] = {
+                "files": manifest[name],
+                **{key: check.summary() for key, check in checks.items()},
+                "fit": _fit_summary(record),
+                "hyperparameters": _hyperparameters(model),
+            }
+            if inverse_needed:
+                inverse, _ = load_inverse_posterior(run.file(manifest[name]["inverse"]))
+                by_targets[name]["inverse_gp"] = {
+                    key: inverse_check(inverse, components, z, v, config)
+                    for key, (_, z, _, v) in samples.items()
+                }
+        main = by_targets[targets[0]]
         summary = {
             "num_train": data.num_points,
             "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
             "estimation_rmse": full.rmse,
             "beta_half": beta_half,
-            "held_out": checks["held_out"].summary(),
+            "targets": targets[0],
+            "held_out": main["held_out"],
             "evaluation_reference": {
                 "reference": evaluation_reference_spec(config),
-                **checks["evaluation_reference"].summary(),
+                **main["evaluation_reference"],
             },
-            "fit": _fit_summary(record),
-            "hyperparameters": _hyperparameters(model),
+            "fit": main["fit"],
+            "hyperparameters": main["hyperparameters"],
+            "posteriors": manifest,
+            "by_targets": {name: by_targets[name] for name in targets[1:]},
         }
+        if inverse_needed:
+            summary["inverse_gp"] = main["inverse_gp"]
         summary["warnings"] = posterior_check_warnings(
-            {name: summary[name] for name in checks}, beta_half
+            {name: summary[name] for name in samples}, beta_half
         )
     with run.stage("figures"):
-        _figures(run, full, checks)
+        _figures(run, full, all_checks[targets[0]])
     summary["wall_times_s"] = {key: round(value, 3) for key, value in run.timings.items()}
     run.write_json(SUMMARY_FILE, summary)
     _print_summary(run, summary)
     return summary
+
+
+def _fit_inverse(components: Components, data: TrainingData) -> Any:
+    r"""The inverse GP of [5] on ``data``: inputs :math:`(z_i, v_i)`, targets
+    :math:`\hat\psi(z_i, u_i) - v_i`, with the forward fit's optimiser settings."""
+    import torch
+
+    from flatgp_torch.gp.inverse_model import InverseGP, inverse_training_set
+
+    inputs, targets = inverse_training_set(data.z, data.u, data.v, components.nominal)
+    model = InverseGP(torch.from_numpy(inputs), torch.from_numpy(targets)).double()
+    return _with_threads(components, model)[0]
 
 
 def _fit_summary(record: Any) -> dict[str, Any]:

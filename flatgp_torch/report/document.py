@@ -22,7 +22,7 @@ import numpy as np
 
 from flatgp_torch.atomic import atomic_write_text
 from flatgp_torch.figures import BarSeries, Line, grouped_bar_chart, line_plot
-from flatgp_torch.report.claims import Claim, claims
+from flatgp_torch.report.claims import Claim, claims, verdict_table
 from flatgp_torch.report.context import context_section, training_section, warnings_section
 from flatgp_torch.report.labels import (
     bounds_sort_key,
@@ -379,6 +379,12 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     training = context.get("training")
     if isinstance(training, Mapping) and training:
         lines += training_section(training)
+    settings = [f for f in STATE_FEEDBACK if any(row["state_feedback"] == f for row in clean)]
+    lines += [
+        "## The paper's claims: verdicts",
+        "",
+        *verdict_table({f"{f} feedback": claims(clean, f) for f in settings}),
+    ]
     tables = error_tables(clean)
     for feedback in STATE_FEEDBACK:
         if not any(row["state_feedback"] == feedback for row in clean):

@@ -1,0 +1,63 @@
+# The plant of the authors' code (utiasDSL/fmpc_socp: drag 3, "taken from the LCSS 2021 paper")
+# in the paper's experiment: with gamma = 3 the evaluation references need up to 24 deg (omega 0.7)
+# and 35 deg (omega 0.9) of pitch, so the +-15 deg bound of Figure 2 (b) binds. The paper's
+# training reference (t sin t, A = 1) is infeasible for this plant (|sin theta| = |y'' + 3 y'| / 10
+# reaches 1.17), so it is replaced by A = 0.5, omega = 0.8 (|sin theta| <= 0.58 over 6.25 s;
+# tests/pipelines/test_paper_parameters.py checks it). Everything else is configs/quadrotor_1d.yaml.
+# Train:    python train.py configs/quadrotor_1d_drag3.yaml
+# Evaluate: python evaluate.py configs/quadrotor_1d_drag3.yaml
+system:
+  name: quadrotor_1d                       # plant registry key (section V)
+  true_params: {tau: 0.2, thrust: 10.0, drag: 3.0}     # the authors' plant: drag 3 (deviation)
+  nominal_params: {tau: 0.15, thrust: 7.0, drag: 0.0}  # prior model of the nominal LQR and GP mean
+sensor:
+  kind: flat_state                         # noisy entries of the flat state s = [z, v]
+  indices: [0, 1, 2]                       # position, velocity, acceleration
+  noise_std: [0.005, 0.01, 0.05]           # std per channel [m, m/s, m/s^2] (section V)
+  dropout: 0.0                             # probability that a sample is lost
+ekf:
+  process_noise: 100.0                     # intensity of the white noise driving v' in the EKF
+  smooth: true                             # RTS-smooth the training targets offline
+  nominal_input: false                     # feed the nominal flat input to the EKF prediction
+lqr:
+  Q: [20.0, 15.0, 5.0]                     # LQR state weight (diagonal, length n); also the CLF (12)
+  R: 0.1                                   # LQR input weight
+training:
+  reference: {kind: t_sin, amplitude: 0.5, omega: 0.8}   # feasible for drag 3 (deviation)
+  duration: 6.25                           # [s]: 5 s of training data (paper) + 1.25 s held out
+  control_dt: 0.01                         # control and sensor period [s]
+  sim_dt: 0.001                            # RK4 step of the plant [s]
+  num_points: 250                          # GP training points, evenly spaced before the held-out block
+  held_out_fraction: 0.2                   # last share of the run held out to measure the GP
+  seed: 0                                  # sensor noise and GP initialisation seed
+  targets: [ekf, exact]                    # posteriors: EKF estimates (main), simulator truth (paper)
+gp:
+  alpha_kernel: {kind: rbf, ard: true}     # k_alpha of kernel (10): ScaleKernel(RBF(ARD))
+  beta_kernel: {kind: rbf, ard: true}      # k_beta of kernel (10)
+  nominal_mean: true                       # prior mean alpha_hat + beta_hat u: the GP learns the residual
+  iterations: 100                          # optimiser steps of the marginal-likelihood fit
+  lr: 1.0                                  # L-BFGS step length
+  restarts: 4                              # differently initialised fits, best marginal likelihood kept
+  optimizer: lbfgs                         # reaches the optimum's long alpha lengthscales (experiments.md)
+  dtype: float64                           # training precision
+  threads: 1                               # torch/BLAS threads of the fit
+controllers:                               # the paper's comparison (Figure 2), in report order
+  - {name: nominal_lqr}
+  - {name: closed_form}
+  - {name: constrained_qp, params: {method: exact}}                        # fast path
+  - {name: constrained_qp, label: constrained_qp_clarabel, params: {method: clarabel}}  # as timed in the paper
+  - {name: robust_lqr, params: {delta: 0.05, max_bound: 100.0}}           # [5]: inverse GP, ratio bound
+  - {name: robust_lqr_exact}                                               # our exact-bound variant of [5]
+  - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}      # filter (17), fast path
+  - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}}  # as timed in the paper
+evaluation:
+  scenarios:
+    - {kind: t_sin, amplitude: 0.2, omegas: [0.3, 0.5, 0.7, 0.9]}  # y_ref = A t sin(w t) (Figure 2)
+  input_bounds: [null, [-0.2617993877991494, 0.2617993877991494]]  # pitch command [rad]: none, +-15 deg
+  duration: 10.0                           # length of each closed-loop run [s]
+  control_dt: 0.01                         # control and sensor period [s]
+  sim_dt: 0.001                            # RK4 step of the plant [s]
+  seeds: [0, 1, 2]                         # sensor-noise seeds of the EKF runs
+  state_feedback: [ekf, "true"]            # EKF in the loop, and the true flat state (paper)
+output:
+  runs_root: runs                          # directory of the run directories
