@@ -409,7 +409,7 @@ def write_inverse_posterior_file(
 ) -> Path:
     """Write the :data:`INVERSE_ARRAYS` of an inverse GP atomically; return the path."""
     tensors = {
-        name: np.ascontiguousarray(arrays[name], dtype=np.float64) for name in INVERSE_ARRAYS
+        name: np.array(arrays[name], dtype=np.float64, order="C") for name in INVERSE_ARRAYS
     }
     num_train, width = tensors["train_inputs"].shape
     header = InverseHeader(

@@ -35,7 +35,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from flatgp_torch.report.labels import (
-    DISPLAY_NAMES,
     bounds_text,
     display_name,
     format_seconds,
@@ -228,15 +227,12 @@ def claims(rows: Sequence[Mapping[str, object]], state_feedback: str) -> list[Cl
             ("at least", TWO_ORDERS),
         )
     )
-    result.append(
-        _time_claim(summaries, "socp", "constrained_qp", "fast path, not in the paper", None)
-    )
-    timed = {socp, qp, *DISPLAY_NAMES}
+    fast = "fast path, not in the paper"
+    result.append(_time_claim(summaries, "socp", "constrained_qp", fast, None))
+    result.append(_time_claim(summaries, socp, "socp", fast, None))
+    timed = {socp, qp, "socp", "constrained_qp", "robust_lqr"}
     extras = dict.fromkeys(s.controller for s in summaries if s.controller not in timed)
-    result.extend(
-        _time_claim(summaries, extra, "socp", "fast path, not in the paper", None)
-        for extra in extras
-    )
+    result.extend(_time_claim(summaries, extra, "socp", fast, None) for extra in extras)
     return result
 
 
