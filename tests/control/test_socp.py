@@ -16,18 +16,22 @@ import math
 import subprocess
 import sys
 import warnings
+from fractions import Fraction
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch.control import socp as socp_module
+from flatgp_torch.control.filter_coefficients import determinant_2x2
 from flatgp_torch.control.socp import ExactFilter, SocpFilter, solve_filter, solve_filter_batch
 from tests.helpers.budget import examples
 
 BETA_HALF = 2.0
 RHO = 625.0
+EPS = float(np.finfo(np.float64).eps)
 FAMILIES = ("inactive", "active", "infeasible", "gamma5_small", "w_zero", "singular")
 FIELDS = ("v_des", "v_nom", "w", "h", "u_min", "u_max")
 
@@ -37,11 +41,40 @@ def gammas(c, sigma):
     return c[..., 0], c[..., 1], sigma[..., 0, 0], 2 * sigma[..., 0, 1], sigma[..., 1, 1]
 
 
+def two_product(a, b):
+    """``a * b`` as the sum of two floats, exactly (Dekker's algorithm, Veltkamp splitting)."""
+
+    def split(x):
+        scaled = 134217729.0 * x  # 2^27 + 1
+        high = scaled - (scaled - x)
+        return high, x - high
+
+    product = a * b
+    (a_high, a_low), (b_high, b_low) = split(a), split(b)
+    error = ((a_high * b_high - product) + a_high * b_low + a_low * b_high) + a_low * b_low
+    return product, error
+
+
+def accurate_determinant(sigma):
+    """det of symmetric 2x2 ``sigma`` to a few ulps of itself, however much s00 s11 - s01^2 cancels."""
+    p1, e1 = two_product(sigma[..., 0, 0], sigma[..., 1, 1])
+    p2, e2 = two_product(sigma[..., 0, 1], sigma[..., 0, 1])
+    return (p1 - p2) + (e1 - e2)
+
+
 def std_and_slope(p, u):
-    """sqrt(var(u)) and d sqrt(var) / du (0 where var = 0) from the eigen-decomposition of Sigma."""
+    """sqrt(var(u)) and d sqrt(var) / du (0 where var = 0) from the eigen-decomposition of Sigma.
+
+    The smaller eigenvalue is det(Sigma) / lambda_max with the determinant computed exactly:
+    eigh's own is accurate only to ~eps lambda_max, which near a kink of sqrt(var) (var dominated
+    by the small eigenvalue) is a relative error far above the KKT tolerance.
+    """
     eigenvalues, eigenvectors = np.linalg.eigh(p["Sigma"])
-    # Below 16 eps lambda_max an eigenvalue is the rounding of a singular Sigma's zero (eigh is
-    # backward stable: its error is a few eps lambda_max). A coarser cut would turn a genuinely
+    largest = eigenvalues[..., 1]
+    smallest = accurate_determinant(p["Sigma"]) / np.where(largest > 0, largest, 1.0)
+    eigenvalues = np.stack([np.where(largest > 0, smallest, eigenvalues[..., 0]), largest], -1)
+    # Below 16 eps lambda_max an eigenvalue is the rounding of a singular Sigma's zero (Sigma's
+    # entries are rounded at eps lambda_max; the filter uses the same rule). A coarser cut would turn a genuinely
     # tiny eigenvalue, e.g. Sigma = diag(1e-12, 100), into a different, singular problem.
     cut = 16 * np.finfo(np.float64).eps * eigenvalues[..., -1:]
     eigenvalues = np.where(eigenvalues <= cut, 0.0, eigenvalues)
@@ -250,7 +283,7 @@ def test_persistent_exact_filter_satisfies_kkt(problems):
 
 
 @pytest.mark.parametrize("solver", [ExactFilter, SocpFilter])
-def test_solve_floats_equals_solve(problems, solver):
+def test_solve_form_equals_solve(problems, solver):
     """The controllers' float entry point gives the bits of solve() on the same data (two
     instances fed the same sequence: Clarabel's result can depend on the previous solve)."""
     instance, twin = solver(u_min=-2.0, u_max=3.0), solver(u_min=-2.0, u_max=3.0)
@@ -259,9 +292,8 @@ def test_solve_floats_equals_solve(problems, solver):
         c, sigma = problems["c"][i], problems["Sigma"][i]
         data = {f: float(problems[f][i]) for f in ("v_des", "v_nom", "w", "h")}
         expected = instance.solve(c, sigma, **data)
-        got = twin.solve_floats(
-            *c.tolist(), sigma[0, 0], 0.5 * (sigma[0, 1] + sigma[1, 0]), sigma[1, 1], **data
-        )
+        form = (*c.tolist(), sigma[0, 0], 0.5 * (sigma[0, 1] + sigma[1, 0]), sigma[1, 1])
+        got = twin.solve_form(tuple(map(float, form)), **data)
         assert (got.u, got.d, got.status) == (expected.u, expected.d, expected.status)
 
 
@@ -634,3 +666,96 @@ def test_exact_is_not_stalled_by_a_near_kink_of_sigma():
     )
     assert solution.status == "optimal"
     assert solution.u == pytest.approx(-2000.0 / 3202.02, rel=1e-12)
+
+
+# --------------------------------------------------------------------------- degenerate instances
+def test_exact_solves_w_zero_with_subnormal_sigma_like_clarabel():
+    """Issue 11: w = 0, a subnormal off-diagonal, u_max = 0 (was fallback:no_convergence)."""
+    p = {
+        "c": np.array([0.0, 1.2445992]),
+        "Sigma": np.array([[0.0, 8.9e-313], [8.9e-313, 17.0]]),
+        "v_des": 0.0, "v_nom": 0.0, "w": 0.0, "h": -1.0, "u_min": -math.inf, "u_max": 0.0,
+    }  # fmt: skip
+    exact = solve_filter(**p, method="exact")
+    clarabel = solve_filter(**p, method="clarabel")
+    assert exact.status == clarabel.status == "optimal"
+    assert abs(exact.u - clarabel.u) <= 1e-12
+    assert exact.d == clarabel.d == 1.0  # the slack max(-h, 0) that w = 0 needs
+    assert kkt_residual_to_rounding(p, exact.u) < 1e-8
+
+
+@pytest.mark.parametrize("w", [1e-300, 1e-160, 1.0])
+def test_exact_converges_on_subnormal_sigma_with_active_constraint(w):
+    p = {
+        "c": np.array([0.0, 1.5]),
+        "Sigma": np.array([[0.0, 8.9e-313], [8.9e-313, 17.0]]),
+        "v_des": 0.0, "v_nom": 0.0, "w": w, "h": -1.0, "u_min": -math.inf, "u_max": 0.0,
+    }  # fmt: skip
+    solution = solve_filter(**p, method="exact")
+    assert solution.status == "optimal"
+    assert kkt_residual_to_rounding(p, solution.u) < 1e-8
+
+
+def test_exact_kkt_regression_eigenvalue_at_rounding_level():
+    """Issue 11: the randomised KKT property failed on Sigma = diag(1.42e-14, 9) (at u = -1.86e-7).
+
+    Its small eigenvalue lies below 16 eps lambda_max, the rounding level of Sigma's entries:
+    the filter's factor treats it as zero, as the independent truth here does.
+    """
+    test_exact_kkt_property.hypothesis.inner_test(
+        data=[0.0, 6.0, 1.192092896e-07, 0.0, 3.0, 0.0, 0.0, 1.0, 0.0],
+        log_scale=0.0,
+        bounds=(0.0, 0.0, False, False),
+    )
+
+
+@pytest.mark.parametrize("bound", [-2.0, 0.0, 3.5])
+@pytest.mark.parametrize("w", [0.0, 0.7])
+def test_exact_zero_width_bounds(bound, w):
+    p = {
+        "c": np.array([0.3, 2.0]), "Sigma": np.array([[0.5, 0.1], [0.1, 0.2]]),
+        "v_des": 1.0, "v_nom": 0.0, "w": w, "h": -0.5, "u_min": bound, "u_max": bound,
+    }  # fmt: skip
+    exact = solve_filter(**p, method="exact")
+    clarabel = solve_filter(**p, method="clarabel")
+    assert exact.status == "optimal" and exact.u == bound
+    assert clarabel.status.startswith("optimal") and clarabel.u == bound
+    assert abs(exact.d - max(float(clf_excess(p, bound)), 0.0)) <= 1e-12
+
+
+def test_exact_kkt_regression_near_kink():
+    """Found by the 10,000-example stress run: Sigma = [[4, 8], [8, 16 + 3.7e-9]] has its kink-like
+    minimum at u = -0.49999904; the solver's u agrees with a 60-digit root of J' to the last
+    digit, and the truth's sqrt(var) needs the exact determinant there."""
+    test_exact_kkt_property.hypothesis.inner_test(
+        data=[0.0, 1.0, 2.0, 4.0, 6.103515625e-05, 0.0, 0.0, -1.0, 0.0],
+        log_scale=0.0,
+        bounds=(0.0, 0.0, False, False),
+    )
+
+
+def test_exact_kkt_regression_cancelling_determinant():
+    """Found by the 10,000-example stress run: det Sigma = 6.5e-9 from 15.8 - 15.8; with the
+    determinant rounded at eps * 15.8 the solver's u was ~600 ulps from the root of J'."""
+    test_exact_kkt_property.hypothesis.inner_test(
+        data=[0.0, 1.0, 1.325512975379615, 3.0, 6.103515625e-05, 0.0, 0.0, -1.0, 0.0],
+        log_scale=0.0,
+        bounds=(0.0, 0.0, False, False),
+    )
+
+
+@settings(max_examples=examples(300), deadline=None)
+@given(
+    entries=st.tuples(st.floats(1e-6, 1e6), st.floats(-1.0, 1.0), st.floats(1e-6, 1e6)),
+    tilt=st.floats(0.0, 1e-3),
+)
+def test_determinant_is_exact_to_a_few_ulps(entries, tilt):
+    """Against rational arithmetic, on matrices close to singular (where s00 s11 - s01^2 cancels)."""
+    s00, correlation, s11 = entries
+    s01 = math.copysign(math.sqrt(s00 * s11) * (1.0 - tilt), correlation)
+    exact = Fraction(s00) * Fraction(s11) - Fraction(s01) ** 2
+    cancelling = exact <= Fraction(s00) * Fraction(s11) / 2**11  # inside the exact branch
+    bound = 4 * math.ulp(float(exact)) if cancelling else 4 * EPS * s00 * s11
+    for xp, cast in ((SCALAR_MATH, float), (np, np.float64)):
+        det = determinant_2x2(cast(s00), cast(s01), cast(s11), xp)
+        assert abs(Fraction(float(det)) - exact) <= Fraction(bound)
