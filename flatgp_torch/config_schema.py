@@ -275,8 +275,9 @@ class ControllerConfig:
 
 
 def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
-    """The paper's comparison: the four baselines, the SOCP filter solved exactly and, for the
-    one evaluation seed ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
+    """The paper's comparison: the four baselines (the robust LQR of [5] and this project's
+    exact-bound variant of it), the SOCP filter solved exactly and, for the one evaluation seed
+    ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
 
     The SOCP parameters are the defaults of :class:`~flatgp_torch.control.settings.FilterSettings`.
     """
@@ -288,6 +289,7 @@ def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
         ControllerConfig("closed_form"),
         ControllerConfig("constrained_qp"),
         ControllerConfig("robust_lqr"),
+        ControllerConfig("robust_lqr_exact"),
         ControllerConfig("socp", params={**shared, "method": settings.method}),
         ControllerConfig(
             "socp",

@@ -40,7 +40,14 @@ def test_defaults_are_the_papers_experiment() -> None:
     socp = {c.label: c for c in config.controllers}["socp"]
     assert socp.params == {"beta_half": 2.0, "rho": 625.0, "method": "exact"}
     names = {c.name for c in config.controllers}
-    assert names == {"nominal_lqr", "closed_form", "constrained_qp", "robust_lqr", "socp"}
+    assert names == {
+        "nominal_lqr",
+        "closed_form",
+        "constrained_qp",
+        "robust_lqr",
+        "robust_lqr_exact",
+        "socp",
+    }
 
 
 def test_defaults_equal_the_paper_config() -> None:

@@ -1,4 +1,4 @@
-r"""The five tracking controllers compared in the paper, behind one interface.
+r"""The tracking controllers compared in the paper, behind one interface.
 
 Every controller tracks a reference :math:`(z_{ref}(t), v_{ref}(t))` of a flat system with the
 LQR outer loop of a :class:`~flatgp_torch.control.clf.ClfDesign`,
@@ -14,7 +14,10 @@ and differs in how it turns :math:`v_{des}` into the plant input :math:`u`:
 ``closed_form``     Theorem 1: the unconstrained minimiser of (14), clipped to the bounds.
 ``constrained_qp``  (14) subject to :math:`u_{min} \le u \le u_{max}`.
 ``socp``            the stability filter (17)/(20), :func:`~flatgp_torch.control.solve_filter`.
-``robust_lqr``      Greeff & Schoellig (L-CSS 2021), bound in :mod:`.robust`.
+``robust_lqr``      Greeff & Schoellig (L-CSS 2021) as its authors built it: an inverse GP
+                    and a ratio-of-Gaussians bound, :mod:`.robust_inverse`.
+``robust_lqr_exact`` this project's variant of [5] on the forward posterior: the exact
+                    Gaussian bound of :mod:`.robust`.
 ==================  ======================================================================
 
 The learning controllers read the GP posterior only through ``affine_form(z)``:
@@ -62,6 +65,7 @@ from flatgp_torch.control.controller_base import (
 )
 from flatgp_torch.control.filter_base import filter_settings
 from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
+from flatgp_torch.control.robust_inverse import InverseRobustLQR
 from flatgp_torch.control.settings import FilterMethod
 from flatgp_torch.systems.base import FlatSystem
 
@@ -217,7 +221,9 @@ class SocpController(Controller):
 
 
 class RobustLQR(Controller):
-    r"""Robust LQR of Greeff & Schoellig (IEEE L-CSS 2021) on the learned posterior,
+    r"""This project's variant of the robust LQR of Greeff & Schoellig (IEEE L-CSS 2021): on the
+    forward control-affine posterior instead of [5]'s inverse GP (that one is
+    :class:`~flatgp_torch.control.robust_inverse.InverseRobustLQR`, ``robust_lqr``),
 
     .. math::
 
@@ -237,7 +243,7 @@ class RobustLQR(Controller):
     ``max_bound`` and flagged as a fallback.
     """
 
-    name: ClassVar[str] = "robust_lqr"
+    name: ClassVar[str] = "robust_lqr_exact"
 
     def __init__(
         self,
@@ -301,7 +307,15 @@ class RobustLQR(Controller):
 
 
 CONTROLLERS: dict[str, type[Controller]] = {
-    cls.name: cls for cls in (NominalLQR, ClosedForm, ConstrainedQP, SocpController, RobustLQR)
+    cls.name: cls
+    for cls in (
+        NominalLQR,
+        ClosedForm,
+        ConstrainedQP,
+        SocpController,
+        InverseRobustLQR,
+        RobustLQR,
+    )
 }
 
 _COMPONENTS = ("posterior", "nominal", "clf", "input_bounds")

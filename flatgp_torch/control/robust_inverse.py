@@ -55,8 +55,8 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
-from flatgp_torch.control.clf import ClfDesign
-from flatgp_torch.control.controllers import Controller, Decision
+from flatgp_torch.control.clf import ClfDesign, ClfTerms
+from flatgp_torch.control.controller_base import Controller, Decision, check_nominal
 from flatgp_torch.control.ratio_bound import DEFAULT_CAP, ratio_bound
 from flatgp_torch.systems.base import FlatSystem
 
@@ -191,13 +191,11 @@ class InverseRobustLQR(Controller):
                 "robust_lqr needs the inverse GP (predict(z, v), noise_variance), got "
                 f"{type(posterior).__name__}"
             )
-        if not isinstance(nominal, FlatSystem):
-            raise TypeError(f"nominal must be a FlatSystem, got {type(nominal).__name__}")
-        self.posterior, self.nominal = posterior, nominal
+        self.posterior, self.nominal = posterior, check_nominal(nominal)
         self.settings = RobustInverseSettings(delta, max_bound, boundary_layer)
 
-    def decide(self, z: np.ndarray, v_des: float, w: float, h: float) -> Decision:
-        step = inverse_robust_step(self.posterior, z, v_des, w, self.settings)
+    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        step = inverse_robust_step(self.posterior, z, terms.v_nom, terms.w, self.settings)
         if not math.isfinite(step.v_command):
             return Decision(math.nan, "nonfinite_posterior")
         extras = {

@@ -408,9 +408,7 @@ def write_inverse_posterior_file(
     metadata: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write the :data:`INVERSE_ARRAYS` of an inverse GP atomically; return the path."""
-    tensors = {
-        name: np.array(arrays[name], dtype=np.float64, order="C") for name in INVERSE_ARRAYS
-    }
+    tensors = {name: np.array(arrays[name], dtype=np.float64, order="C") for name in INVERSE_ARRAYS}
     num_train, width = tensors["train_inputs"].shape
     header = InverseHeader(
         schema=INVERSE_SCHEMA_NAME,

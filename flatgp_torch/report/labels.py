@@ -27,9 +27,6 @@ DISPLAY_NAMES = {
     "constrained_qp": "constrained QP",
     "robust_lqr": "robust LQR",
     "socp": "SOCP",
-    "robust_lqr_exact": "robust LQR, exact bound (ours)",
-    "socp_clarabel": "SOCP (cvxpy + Clarabel)",
-    "constrained_qp_clarabel": "constrained QP (cvxpy + Clarabel)",
 }
 
 

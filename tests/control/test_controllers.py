@@ -35,7 +35,7 @@ LEARNING = [
     ("constrained_qp", {"method": "clarabel"}),
     ("socp", {"method": "exact"}),
     ("socp", {"method": "clarabel"}),
-    ("robust_lqr", {}),
+    ("robust_lqr_exact", {}),
 ]
 DIAGNOSTIC_KEYS = {"solve_time_s", "status", "slack", "fallback", "v_des", "saturated"}
 
@@ -380,6 +380,7 @@ def test_make_controller_routes_components_and_parameters(plant, nominal, clf):
         "constrained_qp",
         "socp",
         "robust_lqr",
+        "robust_lqr_exact",
     }
 
 
@@ -389,11 +390,11 @@ def test_make_controller_routes_components_and_parameters(plant, nominal, clf):
         ("lqr", {}, {}, r"unknown controller 'lqr'; valid: \['closed_form'"),
         ("socp", {"beta": 2.0}, {}, r"unknown parameter\(s\) \['beta'\].*valid: \['beta_half'"),
         ("closed_form", {}, {"posterior": None}, "needs a posterior"),
-        ("robust_lqr", {}, {"nominal": None}, "needs a nominal"),
+        ("robust_lqr_exact", {}, {"nominal": None}, "needs a nominal"),
         ("socp", {"method": "mosek"}, {}, "method must be one of"),
         ("socp", {"rho": -1.0}, {}, "rho must be"),
         ("socp", {"beta_half": -0.5}, {}, r"beta_half must be finite and >= 0, got -0.5"),
-        ("robust_lqr", {"delta": 1.5}, {}, "delta must lie"),
+        ("robust_lqr_exact", {"delta": 1.5}, {}, "delta must lie"),
         ("closed_form", {}, {"input_bounds": (1.0, -1.0)}, "input_bounds"),
     ],
 )

@@ -106,7 +106,8 @@ def test_controller_applies_the_nominal_inverse_of_the_commanded_flat_input():
     controller = InverseRobustLQR(inverse, nominal, clf, None)
     u, info = controller.compute(1.0, z, reference)
     z_ref, v_ref = reference.flat(1.0, 3)
-    v_des, w, _ = clf.step_terms(z - z_ref, v_ref)
+    terms = clf.terms(z - z_ref, v_ref)
+    v_des, w = terms.v_nom, terms.w
     step = inverse_robust_step(inverse, z, v_des, w, RobustInverseSettings())
     assert u == pytest.approx(float(nominal.inverse(z, step.v_command)), rel=1e-12)
     assert info["bound"] == step.bound and info["denominator"] == step.denominator

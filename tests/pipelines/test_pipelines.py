@@ -49,9 +49,9 @@ def quick_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 #: Rows of configs/quick.yaml, counted from the file: 4 controllers x 2 bounds x 2 omegas x
 #: (1 EKF seed + 1 true-state run); socp_clarabel's ``seeds: [0]`` is the only seed anyway.
 QUICK_ROWS = 32
-#: Rows of configs/quadrotor_1d.yaml: 5 controllers x 2 bounds x 4 omegas x (3 EKF seeds + 1
-#: true-state run) = 160, plus socp_clarabel (``seeds: [0]``) x 2 x 4 x (1 + 1) = 16.
-PAPER_ROWS = 176
+#: Rows of configs/quadrotor_1d.yaml: 8 controller entries (both solver paths of the SOCP and
+#: the QP on every seed) x 2 bounds x 4 omegas x (3 EKF seeds + 1 true-state run).
+PAPER_ROWS = 256
 #: (controller, constrained, omega, seed, state_feedback) of socp_clarabel in quick.yaml.
 QUICK_CLARABEL_CELLS = {
     ("socp_clarabel", False, 0.3, 0, "ekf"),
@@ -162,7 +162,7 @@ def test_rollout_specs_cover_the_grid_once() -> None:
         ("socp", True, 0.3, 2, "ekf"),
         ("socp", True, 0.3, 0, "true"),
     }
-    assert {c[3] for c in cells if c[0] == "socp_clarabel"} == {0}
+    assert {c[3] for c in cells if c[0] == "socp_clarabel"} == {0, 1, 2}  # timed like the paper
 
 
 def test_controller_bank_batch_equals_separate_rollouts() -> None:

@@ -149,7 +149,8 @@ def test_report_renders_context_and_coverage(written_report: tuple[Path, str]) -
     assert "| clarabel | 0.0012 |" in markdown
     assert "`heldout.coverage`: 93.8% of the `heldout` points" in markdown
     assert f"{100 * math.erf(2 / math.sqrt(2)):.1f}% for beta^(1/2) = 2" in markdown
-    assert "robust LQR time / SOCP time**: 160x" in section(markdown, "true")
+    assert "robust LQR time / socp_clarabel time**: 8x" in section(markdown, "true")
+    assert "## The paper's claims: verdicts" in markdown
 
 
 def test_figures_exist_and_are_png(written_report: tuple[Path, str]) -> None:
@@ -181,7 +182,7 @@ def test_report_with_minimal_context(tmp_path: Path) -> None:
     markdown = path.read_text()
     assert "## True flat state" in markdown and "## Sensors" not in markdown
     assert "Learned model" not in markdown
-    assert "not measured (needs rows of robust_lqr and socp)" in markdown
+    assert "not measured (needs rows of robust_lqr and socp_clarabel)" in markdown
     assert "SOCP vs robust LQR, no input bounds**: not measured (needs nonzero errors" in markdown
 
 
