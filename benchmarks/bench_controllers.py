@@ -11,7 +11,9 @@ so that this process never imports torch (the numpy-only runtime, as in a contro
 Measured, with BLAS pinned to one thread (threadpoolctl), on flat states around a reference:
 
 * the decision time ``solve_time_s`` of every controller (error, outer loop, posterior query
-  ``affine_form``, solve) with the nominal-mean posterior;
+  ``affine_form``, solve) with the nominal-mean posterior; the robust LQR of [5] (``robust_lqr``)
+  reads an inverse GP fitted to the same data (GP mean, its ``v``-derivative and the
+  ratio-of-Gaussians bound per step), ``robust_lqr_exact`` the forward posterior;
 * the posterior query alone, with the nominal and with the zero prior mean (their difference
   is the cost of the nominal model's flat maps per query), and the filter solve alone (the pre-validated
   :class:`~flatgp_torch.control.exact_filter.ExactFilter` vs. the persistent cvxpy/Clarabel
@@ -53,6 +55,7 @@ from threadpoolctl import threadpool_limits
 from flatgp_torch import AffinePosterior, load_posterior
 from flatgp_torch.control import Controller, SocpFilter, lqr_clf, make_controller
 from flatgp_torch.control.exact_filter import ExactFilter
+from flatgp_torch.pipelines.run_posteriors import load_inverse_posterior
 from flatgp_torch.references import Sinusoid
 from flatgp_torch.systems import make_system
 
@@ -65,6 +68,7 @@ CONTROLLERS = [
     ("socp/exact", {"method": "exact"}),
     ("socp/clarabel", {"method": "clarabel"}),
     ("robust_lqr", {}),
+    ("robust_lqr_exact", {}),
 ]
 REFERENCE = Sinusoid(amplitude=0.5, omega=0.7)
 PUSH = 3.0  # v_des - v_nom along sign(w) of the "CLF pushed" solve problems
@@ -98,6 +102,33 @@ def build_posterior(num_train: int, prior_mean: str, path: str, seed: int) -> No
     model, _ = fit_gp(model, iterations=30, lr=0.1, progress=False)
     metadata = {"benchmark": "bench_controllers", "N": num_train, "prior_mean": prior_mean}
     export_posterior(model, path, metadata=metadata)
+
+
+def build_inverse_posterior(num_train: int, path: str, seed: int) -> None:
+    r"""Fit the inverse GP of [5] to the same data as :func:`build_posterior` (inputs
+    :math:`(z, v)`, targets :math:`\hat\psi(z, u) - v`) and write it (runs in a child)."""
+    import torch
+
+    from flatgp_torch import fit_gp
+    from flatgp_torch.gp.inverse_model import (
+        InverseGP,
+        inverse_posterior_arrays,
+        inverse_training_set,
+    )
+    from flatgp_torch.gp.posterior_file import write_inverse_posterior_file
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(seed)
+    plant = make_system("quadrotor_1d")
+    nominal = make_system("quadrotor_1d", variant="nominal")
+    times = rng.uniform(0.0, 20.0, size=num_train)
+    z = REFERENCE.flat(times, 3)[0] + rng.normal(0.0, [0.2, 0.2, 0.5], size=(num_train, 3))
+    u = rng.uniform(-0.5, 0.5, size=num_train)
+    v = plant.flat_input(z, u) + rng.normal(0.0, 0.05, size=num_train)
+    inputs, targets = inverse_training_set(z, u, v, nominal)
+    model = InverseGP(torch.from_numpy(inputs), torch.from_numpy(targets)).double()
+    fit_gp(model, iterations=30, lr=0.1, progress=False)
+    write_inverse_posterior_file(path, inverse_posterior_arrays(model), {"N": num_train})
 
 
 def _states(count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -155,16 +186,17 @@ def _solve_time(solver: ExactFilter | SocpFilter, problems: list[tuple]) -> Call
 
 
 def benchmark_size(
-    paths: dict[str, Path], steps: int, block: int, seed: int
+    paths: dict[str, Path], inverse_path: Path, steps: int, block: int, seed: int
 ) -> dict[str, dict[str, tuple[float, float]]]:
     """Median and p99 latency [us] of each controller and of the isolated queries and solves.
 
     ``paths`` maps each of :data:`PRIOR_MEANS` to an exported posterior; the controllers use
-    the nominal-mean one. Returns ``{schedule: {label: (median, p99)}}`` for the schedules
+    the nominal-mean one, ``robust_lqr`` the inverse GP at ``inverse_path``. Returns ``{schedule: {label: (median, p99)}}`` for the schedules
     ``"control loop"`` (``block`` consecutive states per turn) and ``"interleaved"`` (one).
     """
     posteriors = {mean: load_posterior(path) for mean, path in paths.items()}
     posterior = posteriors["nominal"]
+    inverse, _ = load_inverse_posterior(inverse_path)
     clf = lqr_clf(3, Q=[20.0, 15.0, 5.0], R=0.1)
     nominal = make_system("quadrotor_1d", variant="nominal")
     controllers = {
@@ -172,7 +204,7 @@ def benchmark_size(
             label.split("/")[0],
             clf=clf,
             nominal=nominal,
-            posterior=posterior,
+            posterior=inverse if label == "robust_lqr" else posterior,
             input_bounds=INPUT_BOUNDS,
             **params,
         )
@@ -285,8 +317,18 @@ def main() -> None:
                 child.join()
                 if child.exitcode != 0:
                     raise SystemExit(f"building the N={num_train} {mean}-mean posterior failed")
+            inverse_path = Path(directory) / f"inverse_{num_train}.safetensors"
+            child = spawn.Process(
+                target=build_inverse_posterior, args=(num_train, str(inverse_path), args.seed)
+            )
+            child.start()
+            child.join()
+            if child.exitcode != 0:
+                raise SystemExit(f"building the N={num_train} inverse GP failed")
             with threadpool_limits(limits=1):
-                results[num_train] = benchmark_size(paths, args.steps, args.block, args.seed)
+                results[num_train] = benchmark_size(
+                    paths, inverse_path, args.steps, args.block, args.seed
+                )
     print(_table(results))
     print(_verdict(results))
     if args.json is not None:

@@ -11,10 +11,12 @@ training:
   control_dt: 0.01                         # control and sensor period [s]
   sim_dt: 0.002                            # RK4 step of the plant [s]
   num_points: 80                           # GP training points
+  targets: [ekf, exact]                    # posteriors: EKF estimates (main), simulator truth
 gp: {optimizer: adam, iterations: 60, lr: 0.3, restarts: 2}   # a short fit (L-BFGS also fits these 80 points)
 controllers:
   - {name: nominal_lqr}
   - {name: closed_form}
+  - {name: robust_lqr}                     # [5]: inverse GP and ratio-of-Gaussians bound
   - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}   # filter (17)
   - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}, seeds: [0]}  # timing only
 evaluation:

@@ -17,6 +17,7 @@ from flatgp_torch.config import config_hash, load_config
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.data import TrainingData
 from flatgp_torch.gp.posterior import load_posterior
+from flatgp_torch.gp.posterior_file import read_posterior_file
 from flatgp_torch.pipelines.components import build_components, reference_from_config
 from flatgp_torch.pipelines.evaluate import (
     ControllerBank,
@@ -46,9 +47,9 @@ def quick_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return train, evaluate
 
 
-#: Rows of configs/quick.yaml, counted from the file: 4 controllers x 2 bounds x 2 omegas x
+#: Rows of configs/quick.yaml, counted from the file: 5 controllers x 2 bounds x 2 omegas x
 #: (1 EKF seed + 1 true-state run); socp_clarabel's ``seeds: [0]`` is the only seed anyway.
-QUICK_ROWS = 32
+QUICK_ROWS = 40
 #: Rows of configs/quadrotor_1d.yaml: 8 controller entries (both solver paths of the SOCP and
 #: the QP on every seed) x 2 bounds x 4 omegas x (3 EKF seeds + 1 true-state run).
 PAPER_ROWS = 256
@@ -145,6 +146,36 @@ def test_results_are_complete_and_socp_beats_nominal_lqr(quick_runs: tuple[Path,
     text = (evaluate / "report.md").read_text()
     assert "socp_clarabel" in text
     assert read_manifest(evaluate)["posterior"].endswith("posterior.safetensors")
+
+
+def test_each_panel_reads_the_posterior_of_its_setting(quick_runs: tuple[Path, Path]) -> None:
+    """quick.yaml trains on EKF and on exact targets: the ``true`` panel reads the exact
+    posterior, the ``ekf`` panel the EKF one, each with its inverse GP, and the report says so."""
+    train, evaluate = quick_runs
+    summary = json.loads((train / "summary.json").read_text())
+    assert summary["posteriors"] == {
+        "ekf": {"forward": "posterior.safetensors", "inverse": "inverse_posterior.safetensors"},
+        "exact": {
+            "forward": "posterior_exact.safetensors",
+            "inverse": "inverse_posterior_exact.safetensors",
+        },
+    }
+    dataset = TrainingData.load(train / "dataset.npz")
+    exact, _ = read_posterior_file(train / "posterior_exact.safetensors")
+    np.testing.assert_array_equal(exact.train_inputs[:, :3], dataset.z_true)  # the truth
+    ekf, _ = read_posterior_file(train / "posterior.safetensors")
+    np.testing.assert_array_equal(ekf.train_inputs[:, :3], dataset.z)  # the estimates
+    for name in ("ekf", "exact"):
+        check = (
+            summary["inverse_gp"] if name == "ekf" else summary["by_targets"][name]["inverse_gp"]
+        )
+        assert 0.0 <= check["held_out"]["bound_at_cap"] <= 1.0
+    text = (evaluate / "report.md").read_text()
+    assert f"| true | {train / 'posterior_exact.safetensors'} | exact | 0 |" in text
+    assert f"| ekf | {train / 'posterior.safetensors'} | ekf | 0 |" in text
+    assert "## The paper's claims: verdicts" in text
+    rows = json.loads((evaluate / "results.json").read_text())["rows"]
+    assert {r["state_feedback"] for r in rows if r["controller"] == "robust_lqr"} == {"ekf", "true"}
 
 
 def test_rollout_specs_cover_the_grid_once() -> None:
