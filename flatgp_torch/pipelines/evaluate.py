@@ -4,6 +4,9 @@ The grid is controller x input-bound setting x scenario (reference, :math:`\omeg
 feedback x seed. With ``state_feedback = "ekf"`` the controller sees the EKF's estimate of the
 flat state from noisy sensors (one rollout per noise seed); with ``"true"`` it sees the true flat
 state (the paper's setting), which involves no randomness, so it runs once (first seed).
+Each panel reads the posterior trained for its setting (``true``: exact targets, ``ekf``: EKF
+targets, when the training run has both; the robust LQR of [5] its inverse GP), as
+:mod:`flatgp_torch.pipelines.run_posteriors` decides; the report names them.
 Each rollout gives one result row (keys: :data:`flatgp_torch.report.ROW_KEYS`):
 
 .. math::

@@ -5,9 +5,16 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    (:func:`flatgp_torch.pipelines.collect.collect_training_data`).
 2. The last ``training.num_held_out`` samples, a contiguous block at the end of the run, are
    held out; ``training.num_points`` evenly spaced samples of the run before them train the GP.
-3. :func:`flatgp_torch.fit_gp` maximises the exact marginal likelihood of a
-   :class:`~flatgp_torch.ControlAffineGP` (restarts in one batch), optionally with the
-   nominal model as prior mean, and :func:`~flatgp_torch.export_posterior` writes it.
+3. For each entry of ``training.targets`` (``ekf``: the estimates; ``exact``: the simulator's
+   true flat state and flat input at the same samples,
+   :func:`~flatgp_torch.pipelines.collect.with_targets`) :func:`flatgp_torch.fit_gp` maximises
+   the exact marginal likelihood of a :class:`~flatgp_torch.ControlAffineGP` (restarts in one
+   batch), optionally with the nominal model as prior mean, and
+   :func:`~flatgp_torch.export_posterior` writes it; when a config lists the robust LQR of [5],
+   its inverse GP (:class:`~flatgp_torch.gp.inverse_model.InverseGP`, inputs :math:`(z, v)`,
+   targets :math:`\hat\psi(z, u) - v`) is fitted on the same data with the same optimiser and
+   written as the second posterior-file kind. File names:
+   :mod:`~flatgp_torch.pipelines.run_posteriors`.
 4. The exported (numpy) posterior is compared with the true flat input
    :math:`v = \psi(z, u)` of the plant on two sets of samples :math:`(z_i, u_i, v_i)`: the
    held-out block (``held_out``: the training reference, beyond the training data in time)
@@ -19,7 +26,10 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    .. math:: \frac{1}{M} \sum_{i=1}^M \mathbb 1\big[|\mu(z_i, u_i) - v_i| \le
        \beta^{1/2} \sigma(z_i, u_i)\big], \qquad \beta^{1/2} = \text{the SOCP's beta\_half}.
 
-The run directory receives ``dataset.npz``, ``posterior.safetensors``, ``summary.json`` (with
+Every posterior gets both checks (the main one at the top level of the summary, the others
+under ``by_targets``), every inverse GP the :mod:`~flatgp_torch.pipelines.inverse_check` on the
+same samples (``inverse_gp``). The run directory receives ``dataset.npz``, the posterior files,
+``summary.json`` (with
 the :mod:`~flatgp_torch.pipelines.run_warnings` of both checks under ``warnings``, also printed
 to stderr) and ``figures/`` (training data; GP mean with its :math:`\beta^{1/2}\sigma` band on
 both sets).

@@ -14,7 +14,7 @@ import pytest
 from flatgp_torch.config import load_config
 from flatgp_torch.data import SCHEMA_VERSION, TrainingData
 from flatgp_torch.estimation import FlatEstimate
-from flatgp_torch.pipelines.collect import collect_training_data, estimation_rmse
+from flatgp_torch.pipelines.collect import collect_training_data, estimation_rmse, with_targets
 from flatgp_torch.pipelines.components import Components, build_components
 from flatgp_torch.references import make_reference
 from tests.helpers.cli_runs import QUICK
@@ -206,3 +206,21 @@ def test_invalid_arguments_raise() -> None:
             z_true=np.zeros((3, 1)),
             v_true=np.zeros(3),
         )
+
+
+def test_exact_targets_are_the_simulators_flat_state_and_flat_input(
+    paper_run: TrainingData,
+) -> None:
+    exact = with_targets(paper_run, "exact")
+    np.testing.assert_array_equal(exact.z, paper_run.z_true)
+    np.testing.assert_array_equal(exact.v, paper_run.v_true)
+    np.testing.assert_array_equal(exact.u, paper_run.u)
+    assert exact.provenance["targets"] == "exact"
+    config = load_config(QUICK)
+    plant = build_components(config).plant
+    # psi(z(t_k), u_{k-1}) of the true plant: the target an ideal sensor would give
+    np.testing.assert_allclose(exact.v, plant.flat_input(exact.z, exact.u), rtol=1e-12)
+    ekf = with_targets(paper_run, "ekf")
+    np.testing.assert_array_equal(ekf.v, paper_run.v)
+    with pytest.raises(ValueError, match="targets must be one of"):
+        with_targets(paper_run, "noisy")

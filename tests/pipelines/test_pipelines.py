@@ -25,6 +25,7 @@ from flatgp_torch.pipelines.evaluate import (
     rollout_row,
     rollout_specs,
 )
+from flatgp_torch.pipelines.run_posteriors import PosteriorSet
 from flatgp_torch.pipelines.train import PosteriorCheck, split_indices
 from flatgp_torch.rundir import read_manifest
 from flatgp_torch.simulation import simulate, simulate_batch
@@ -176,6 +177,24 @@ def test_each_panel_reads_the_posterior_of_its_setting(quick_runs: tuple[Path, P
     assert "## The paper's claims: verdicts" in text
     rows = json.loads((evaluate / "results.json").read_text())["rows"]
     assert {r["state_feedback"] for r in rows if r["controller"] == "robust_lqr"} == {"ekf", "true"}
+
+
+def test_a_pinned_posterior_serves_every_panel(quick_runs: tuple[Path, Path]) -> None:
+    """``--posterior PATH`` pins every panel to PATH and to the inverse GP of PATH's targets."""
+    train, _ = quick_runs
+    summary = json.loads((train / "summary.json").read_text())
+    path = train / "posterior_exact.safetensors"
+    pinned = PosteriorSet.of_run(path, load_posterior(path), summary, pinned=True)
+    for feedback in ("ekf", "true"):
+        models = pinned.for_panel(feedback)
+        assert (models.path, models.targets) == (path, "exact")
+        assert models.inverse_path == train / "inverse_posterior_exact.safetensors"
+    main = train / "posterior.safetensors"
+    found = PosteriorSet.of_run(main, load_posterior(main), summary, pinned=False)
+    assert found.for_panel("ekf").path == main
+    assert found.for_panel("true").path == path
+    assert found.for_panel("true").model_for("robust_lqr") is found.for_panel("true").inverse
+    assert found.for_panel("true").model_for("socp") is found.for_panel("true").posterior
 
 
 def test_rollout_specs_cover_the_grid_once() -> None:
