@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from flatgp_torch.config import ExperimentConfig
+from flatgp_torch.config import ConfigError, ExperimentConfig
 from flatgp_torch.control.robust_inverse import (
     InverseModel,
     RobustInverseSettings,
@@ -36,10 +36,17 @@ __all__ = ["inverse_check", "robust_settings"]
 
 
 def robust_settings(config: ExperimentConfig) -> RobustInverseSettings:
-    """The settings of the first ``robust_lqr`` entry of ``config`` (the paper's if none)."""
-    for entry in config.controllers:
+    """The settings of the first ``robust_lqr`` entry of ``config`` (the paper's if none).
+
+    Raises:
+        ConfigError: at ``controllers.<i>.params``, for an unknown or invalid parameter.
+    """
+    for index, entry in enumerate(config.controllers):
         if entry.name == "robust_lqr":
-            return RobustInverseSettings(**{k: float(v) for k, v in entry.params.items()})
+            try:
+                return RobustInverseSettings(**entry.params)
+            except (TypeError, ValueError) as error:
+                raise ConfigError(f"controllers.{index}.params", str(error)) from None
     return RobustInverseSettings()
 
 

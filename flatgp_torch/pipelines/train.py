@@ -53,7 +53,7 @@ from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.gp.posterior_file import write_inverse_posterior_file
 from flatgp_torch.pipelines.collect import collect_training_data, with_targets
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.pipelines.inverse_check import inverse_check
+from flatgp_torch.pipelines.inverse_check import inverse_check, robust_settings
 from flatgp_torch.pipelines.run_posteriors import (
     load_inverse_posterior,
     posterior_manifest,
@@ -84,7 +84,9 @@ class TrainingSetup:
 
 def prepare_training(config: ExperimentConfig) -> TrainingSetup:
     """Build and cross-check everything the run needs (raises ConfigError, writes nothing)."""
-    return TrainingSetup(build_components(config))
+    components = build_components(config)
+    robust_settings(config)  # the inverse GP's check uses the robust LQR's settings
+    return TrainingSetup(components)
 
 
 def split_indices(
