@@ -126,7 +126,6 @@ def prepare_evaluation(
     """
     components = build_components(config)
     notes: list[str] = []
-    pinned = posterior_path is not None
     if posterior_path is None:
         run = latest_run(
             config.output.runs_root,
@@ -164,7 +163,7 @@ def prepare_evaluation(
         summary = json.loads((path.parent / SUMMARY_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         summary = {}
-    posteriors = PosteriorSet.of_run(path, posterior, summary, pinned=pinned)
+    posteriors = PosteriorSet.of_run(path, posterior, summary)
     diagnostics = [  # validates names and parameters; one step measures the diagnostics
         _first_step_diagnostics(
             components, index, posteriors.for_panel(feedback).model_for(entry.name)

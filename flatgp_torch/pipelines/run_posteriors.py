@@ -16,8 +16,11 @@ The first entry is the run's *main* posterior, ``posterior.safetensors`` (the fi
 
 The evaluation feeds each state-feedback panel the posterior of its own setting
 (:data:`PANEL_TARGETS`: ``true`` reads the ``exact`` posterior, ``ekf`` the ``ekf`` one) when
-the run has it, else the main one. ``evaluate.py --posterior PATH`` pins the forward posterior
-of every panel to ``PATH``; the inverse GP is then the one trained on the same targets.
+the run has it, else the main one. ``evaluate.py --posterior PATH`` chooses the training run
+(the directory of ``PATH``, whose ``summary.json`` lists the siblings) instead of the latest one,
+and ``PATH`` is the main posterior (the one of the panels whose targets the run lacks); a file
+without a ``summary.json`` beside it serves every panel. To evaluate every panel with one
+posterior, train with one entry in ``training.targets``.
 """
 
 from __future__ import annotations
@@ -155,14 +158,13 @@ class PosteriorSet:
 
     by_targets: Mapping[str, PanelModels]
     main: str
-    pinned: bool
 
     @classmethod
     def of_run(
-        cls, path: Path, posterior: AffinePosterior, summary: Mapping[str, Any], *, pinned: bool
+        cls, path: Path, posterior: AffinePosterior, summary: Mapping[str, Any]
     ) -> PosteriorSet:
-        """The set around the loaded ``posterior`` at ``path`` (the main one, or pinned by
-        ``--posterior``), with the sibling files that ``summary["posteriors"]`` lists."""
+        """The set around the loaded main ``posterior`` at ``path``, with the sibling files
+        that ``summary["posteriors"]`` lists."""
         manifest = summary.get("posteriors")
         manifest = manifest if isinstance(manifest, Mapping) else {}
         main = _targets_of(posterior) or next(iter(manifest), "ekf")
@@ -170,8 +172,6 @@ class PosteriorSet:
         models: dict[str, PanelModels] = {}
         for targets, files in manifest.items():
             forward = path if targets == main else directory / str(files["forward"])
-            if pinned and targets != main:
-                continue
             inverse_name = files.get("inverse")
             inverse_path = None if inverse_name is None else directory / str(inverse_name)
             models[targets] = PanelModels(
@@ -182,7 +182,7 @@ class PosteriorSet:
                 None if inverse_path is None else _load_inverse(inverse_path),
             )
         models.setdefault(main, PanelModels(main, path, posterior))
-        return cls(models, main, pinned)
+        return cls(models, main)
 
     def for_panel(self, state_feedback: str) -> PanelModels:
         """The models of a panel: its preferred targets if the run has them, else the main."""

@@ -24,9 +24,9 @@ robust LQR time / SOCP time: two       the ratio is >= :data:`TWO_ORDERS` (close
 orders of magnitude                    to 10 on a log scale)
 =====================================  ========================================================
 
-A bounded claim is *not comparable* when the input never lay on a bound in that table ("bound
-inactive on all steps": the bounded and the unbounded problem coincide); any claim is *not
-comparable* when a controller it needs did not run.
+A bounded claim is *not comparable* when the SOCP's input never lay on the bound in that table
+("bound inactive on all SOCP steps": for it the bounded and the unbounded problem coincide); any
+claim is *not comparable* when a controller it needs did not run.
 """
 
 from __future__ import annotations
@@ -114,33 +114,32 @@ def _error_claim(
         f"{per_scenario[low]:+.1f}% ({scenario_text(low)}) to "
         f"{per_scenario[high]:+.1f}% ({scenario_text(high)})"
     )
-    if table.bounds is not None and not table.bounds_ever_active:
-        return Claim(
-            topic,
-            measured,
-            paper,
-            change,
-            VERDICTS[2],
-            "bound inactive on all steps",
-            f"{change:+.1f}%",
-        )
+    if table.bounds is not None and not _ever_active(table, ours):
+        reason = f"bound inactive on all {display_name(ours)} steps"
+        return Claim(topic, measured, paper, change, VERDICTS[2], reason, f"{change:+.1f}%")
     limit = 0.0 if threshold is None else threshold
     holds = change < 0.0 if threshold is None else change <= threshold
     relation = (
         ("<" if threshold is None else "<=") if holds else (">=" if threshold is None else ">")
     )
-    active = _active_text(table, (ours, theirs))
+    active = _active_text(table, ours)
     reason = f"{change:+.1f}% {relation} {limit:+g}%{active}"
     verdict = VERDICTS[0] if holds else VERDICTS[1]
     return Claim(topic, measured, paper, change, verdict, reason, f"{change:+.1f}%")
 
 
-def _active_text(table: ErrorTable, controllers: Sequence[str]) -> str:
-    """``; bound active on 0-28% of steps`` (per scenario, of ``controllers``) for a bounded table."""
+def _ever_active(table: ErrorTable, controller: str) -> bool:
+    """Whether ``controller``'s input lay on a bound at any step of this table."""
+    return any(rate > 0.0 for (_, c), rate in table.saturation.items() if c == controller)
+
+
+def _active_text(table: ErrorTable, controller: str) -> str:
+    """``; SOCP on the bound on 0-28% of steps`` (range over the scenarios) for a bounded table."""
     if table.bounds is None:
         return ""
-    rates = [rate for (_, c), rate in table.saturation.items() if c in controllers]
-    return f"; bound active on {100 * min(rates):.0f}-{100 * max(rates):.0f}% of steps"
+    rates = [rate for (_, c), rate in table.saturation.items() if c == controller]
+    low, high = 100 * min(rates), 100 * max(rates)
+    return f"; {display_name(controller)} on the bound on {low:.0f}-{high:.0f}% of steps"
 
 
 def _pooled(summaries: Sequence[TimeSummary], controller: str) -> float | None:

@@ -179,22 +179,24 @@ def test_each_panel_reads_the_posterior_of_its_setting(quick_runs: tuple[Path, P
     assert {r["state_feedback"] for r in rows if r["controller"] == "robust_lqr"} == {"ekf", "true"}
 
 
-def test_a_pinned_posterior_serves_every_panel(quick_runs: tuple[Path, Path]) -> None:
-    """``--posterior PATH`` pins every panel to PATH and to the inverse GP of PATH's targets."""
+def test_posterior_set_of_a_run(quick_runs: tuple[Path, Path]) -> None:
+    """Each panel's models from the run's summary, whichever of its posteriors is passed."""
     train, _ = quick_runs
     summary = json.loads((train / "summary.json").read_text())
-    path = train / "posterior_exact.safetensors"
-    pinned = PosteriorSet.of_run(path, load_posterior(path), summary, pinned=True)
-    for feedback in ("ekf", "true"):
-        models = pinned.for_panel(feedback)
-        assert (models.path, models.targets) == (path, "exact")
-        assert models.inverse_path == train / "inverse_posterior_exact.safetensors"
+    exact = train / "posterior_exact.safetensors"
     main = train / "posterior.safetensors"
-    found = PosteriorSet.of_run(main, load_posterior(main), summary, pinned=False)
-    assert found.for_panel("ekf").path == main
-    assert found.for_panel("true").path == path
-    assert found.for_panel("true").model_for("robust_lqr") is found.for_panel("true").inverse
-    assert found.for_panel("true").model_for("socp") is found.for_panel("true").posterior
+    for path in (main, exact):
+        found = PosteriorSet.of_run(path, load_posterior(path), summary)
+        assert found.for_panel("ekf").path == main
+        assert found.for_panel("true").path == exact
+        assert found.for_panel("true").inverse_path == train / "inverse_posterior_exact.safetensors"
+        true = found.for_panel("true")
+        assert true.model_for("robust_lqr") is true.inverse
+        assert true.model_for("socp") is true.posterior
+    alone = PosteriorSet.of_run(exact, load_posterior(exact), {})  # no summary: one posterior
+    assert alone.for_panel("ekf").path == alone.for_panel("true").path == exact
+    with pytest.raises(ValueError, match="needs the inverse GP"):
+        alone.for_panel("true").model_for("robust_lqr")
 
 
 def test_rollout_specs_cover_the_grid_once() -> None:

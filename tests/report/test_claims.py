@@ -68,7 +68,7 @@ def test_error_claims_percentages_and_verdicts() -> None:
     change = _change(True, "socp", "robust_lqr")
     assert bounded.value == pytest.approx(change, rel=1e-12)
     assert bounded.verdict == _verdict(change <= NEARLY_AS_GOOD)
-    assert "bound active on" in bounded.reason
+    assert "SOCP on the bound on" in bounded.reason
     qp = measured["SOCP vs constrained QP, -15 <= u <= 15"]
     change = _change(True, "socp", "constrained_qp")
     assert qp.value == pytest.approx(change, rel=1e-12)
@@ -100,7 +100,7 @@ def test_bounded_claims_without_an_active_bound_are_not_comparable() -> None:
     measured = {c.topic: c for c in claims(rows, "true")}
     for topic in ("SOCP vs robust LQR, -15 <= u <= 15", "SOCP vs constrained QP, -15 <= u <= 15"):
         assert measured[topic].verdict == "not comparable"
-        assert measured[topic].reason == "bound inactive on all steps"
+        assert measured[topic].reason == "bound inactive on all SOCP steps"
         assert measured[topic].value is not None
     assert measured["SOCP vs robust LQR, no input bounds"].verdict == "reproduced"
 
