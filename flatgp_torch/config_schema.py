@@ -141,6 +141,12 @@ class TrainingConfig:
     after the first). The last :attr:`num_held_out` of them, a contiguous block at the end of
     the run, are held out to measure the GP's accuracy away from its data; ``num_points``
     evenly spaced samples of the run before that block train the GP.
+
+    ``targets`` lists the training sets fitted, one posterior each: ``ekf`` (the EKF/RTS
+    estimates of the flat state and flat input from the noisy sensors) and ``exact`` (the
+    simulator's true flat state and flat input, no sensor: the paper's idealised setting). The
+    first is the run's main posterior; evaluation feeds the ``true`` panel the ``exact``
+    posterior and the ``ekf`` panel the ``ekf`` one when the run has them.
     """
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -150,6 +156,7 @@ class TrainingConfig:
     num_points: int = field(default=250, metadata=at_least(2))
     held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
     seed: int = field(default=0, metadata=_SEED)
+    targets: tuple[Literal["ekf", "exact"], ...] = field(default=("ekf",), metadata=_DISTINCT)
 
     @property
     def num_samples(self) -> int:
@@ -268,8 +275,9 @@ class ControllerConfig:
 
 
 def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
-    """The paper's comparison: the four baselines, the SOCP filter solved exactly and, for the
-    one evaluation seed ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
+    """The paper's comparison: the four baselines (the robust LQR of [5] and this project's
+    exact-bound variant of it), the SOCP filter solved exactly and, for the one evaluation seed
+    ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
 
     The SOCP parameters are the defaults of :class:`~flatgp_torch.control.settings.FilterSettings`.
     """
@@ -281,6 +289,7 @@ def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
         ControllerConfig("closed_form"),
         ControllerConfig("constrained_qp"),
         ControllerConfig("robust_lqr"),
+        ControllerConfig("robust_lqr_exact"),
         ControllerConfig("socp", params={**shared, "method": settings.method}),
         ControllerConfig(
             "socp",
