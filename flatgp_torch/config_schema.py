@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath, PureWindowsPath
-from typing import Literal
+from typing import Any, Literal
 
 from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
@@ -31,6 +31,7 @@ __all__ = [
     "ControllerConfig",
     "EkfConfig",
     "EvaluationConfig",
+    "ExecutionConfig",
     "ExperimentConfig",
     "GpConfig",
     "KernelConfig",
@@ -141,6 +142,9 @@ class TrainingConfig:
     after the first). The last :attr:`num_held_out` of them, a contiguous block at the end of
     the run, are held out to measure the GP's accuracy away from its data; ``num_points``
     evenly spaced samples of the run before that block train the GP.
+
+    ``seeds``, when set, trains one posterior per seed (each seed draws its own sensor noise
+    and GP initialisation) and replaces ``seed``; left out it is ``[seed]``.
     """
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -150,6 +154,12 @@ class TrainingConfig:
     num_points: int = field(default=250, metadata=at_least(2))
     held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
     seed: int = field(default=0, metadata=_SEED)
+    seeds: tuple[int, ...] | None = field(default=None, metadata=_SEEDS)
+
+    @property
+    def training_seeds(self) -> tuple[int, ...]:
+        """The seeds of the posteriors to train: ``seeds``, else ``(seed,)``."""
+        return self.seeds if self.seeds is not None else (self.seed,)
 
     @property
     def num_samples(self) -> int:
@@ -230,7 +240,8 @@ class GpConfig:
     marginal likelihood is kept. The default fit is L-BFGS (``lr`` is its step length); the
     comparison with Adam is in ``docs/experiments.md``. Exact Cholesky is used up to
     ``max_cholesky_size`` points (default :data:`flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`).
-    The fit runs on ``threads`` torch/BLAS threads.
+    The fit runs on ``threads`` torch/BLAS threads. ``calibrate_beta`` sets the SOCP's
+    :math:`\beta^{1/2}` from the held-out block (:mod:`flatgp_torch.report.calibration`).
     """
 
     alpha_kernel: KernelConfig = field(default_factory=KernelConfig)
@@ -243,6 +254,7 @@ class GpConfig:
     dtype: Literal["float64", "float32"] = "float64"
     max_cholesky_size: int = field(default=MAX_CHOLESKY_SIZE, metadata=at_least(1))
     threads: int = field(default=1, metadata=at_least(1))
+    calibrate_beta: bool = False
 
 
 @dataclass(frozen=True)
@@ -357,6 +369,27 @@ class OutputConfig:
                 )
 
 
+_WORKERS = check(
+    "'auto' or a positive integer",
+    lambda v: v == "auto" or (isinstance(v, int) and not isinstance(v, bool) and v >= 1),
+)
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Where the independent tasks of a run (per-seed fits, rollout batches) execute.
+
+    ``workers``: ``"auto"`` (the usable cores) or a count of processes; ``backend``:
+    ``"local"`` processes or a ``"ray"`` cluster at ``ray_address`` (``null``: the
+    ``RAY_ADDRESS`` environment variable, else a local Ray runtime). Results do not depend on
+    either (:func:`flatgp_torch.execution.run_tasks`).
+    """
+
+    workers: Any = field(default=1, metadata=_WORKERS)
+    backend: Literal["local", "ray"] = "local"
+    ray_address: str | None = None
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """The whole experiment; see the module docstring for the sections.
@@ -373,6 +406,7 @@ class ExperimentConfig:
     gp: GpConfig = field(default_factory=GpConfig)
     controllers: tuple[ControllerConfig, ...] | None = field(default=None, metadata=NON_EMPTY)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:

@@ -44,6 +44,13 @@ from flatgp_torch.pipelines.collect import collect_training_data
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.provenance import experiment_block
 from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
+from flatgp_torch.pipelines.seed_runs import (
+    SEED_RUNS_KEY,
+    SeedRun,
+    config_for_seed,
+    posterior_entry,
+    seed_directory,
+)
 from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
 from flatgp_torch.simulation import Rollout, simulate
 
@@ -55,6 +62,7 @@ __all__ = [
     "prepare_training",
     "run_training",
     "split_indices",
+    "train_one_posterior",
 ]
 
 
@@ -239,7 +247,34 @@ def _hyperparameters(model: Any) -> dict[str, Any]:
 
 
 def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
-    """Execute the pipeline in ``run``; return (and write) the summary."""
+    """Train one posterior per ``training.seeds`` entry (layout: :mod:`.seed_runs`).
+
+    Returns (and writes) the first seed's summary, extended by the list of every seed's
+    posterior under :data:`~flatgp_torch.pipelines.seed_runs.SEED_RUNS_KEY`.
+    """
+    config = setup.components.config
+    seeds = config.training.training_seeds
+    if len(seeds) == 1:
+        return train_one_posterior(setup, run)
+    summaries = [
+        train_one_posterior(
+            prepare_training(config_for_seed(config, seed)),
+            SeedRun(run, seed_directory(position, seed), seed),
+        )
+        for position, seed in enumerate(seeds)
+    ]
+    first = {
+        **summaries[0],
+        SEED_RUNS_KEY: {
+            str(seed): posterior_entry(position, seed) for position, seed in enumerate(seeds)
+        },
+    }
+    run.write_json(SUMMARY_FILE, first)
+    return first
+
+
+def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> dict[str, Any]:
+    """Train the posterior of ``training.seed`` into ``run``; return (and write) its summary."""
     components = setup.components
     config = components.config
     training = config.training
@@ -294,6 +329,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
             ),
         }
         summary = {
+            "seed": training.seed,
             "num_train": data.num_points,
             "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
             "estimation_rmse": full.rmse,
