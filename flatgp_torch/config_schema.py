@@ -325,6 +325,8 @@ class EvaluationConfig:
     pitch, read as degrees (:math:`\pm 0.2618` rad; 15 rad is no pitch command).
     ``state_feedback`` ``"ekf"`` closes the loop through sensors and the EKF, ``"true"`` feeds
     the true flat state (the paper's setting; noise-free, hence run for the first seed only).
+    ``sweeps`` maps dotted config keys to lists of values; the grid is repeated for every
+    point of their cartesian product (:mod:`flatgp_torch.sweeps`).
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
@@ -338,6 +340,7 @@ class EvaluationConfig:
     state_feedback: tuple[Literal["ekf", "true"], ...] = field(
         default=("ekf", "true"), metadata=_DISTINCT
     )
+    sweeps: Mapping[str, tuple[Any, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)

@@ -51,6 +51,7 @@ from flatgp_torch.pipelines.seed_runs import (
     posterior_entry,
     seed_directory,
 )
+from flatgp_torch.report.calibration import calibration, conformal_beta_half
 from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
 from flatgp_torch.simulation import Rollout, simulate
 
@@ -141,6 +142,7 @@ class PosteriorCheck:
             "rmse": float(np.sqrt(np.mean(error**2))),
             "nominal_rmse": float(np.sqrt(np.mean((self.nominal - self.v_true) ** 2))),
             "coverage": float(np.mean(np.abs(error) <= self.beta_half * self.sigma)),
+            "calibration": calibration(self.mean, self.sigma, self.v_true).to_data(),
         }
 
 
@@ -307,6 +309,9 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
     with run.stage("validate"), threadpool_limits(limits=1):
         posterior = load_posterior(posterior_path)
         beta_half = _beta_half(config)
+        if config.gp.calibrate_beta:
+            mean, var = posterior.predict(held_out.z, held_out.u)
+            beta_half = conformal_beta_half(mean, np.sqrt(var), held_out.v)
         rollout = evaluation_reference_rollout(components)
         checks = {
             "held_out": PosteriorCheck.of(
@@ -334,6 +339,7 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
             "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
             "estimation_rmse": full.rmse,
             "beta_half": beta_half,
+            "beta_half_source": "conformal" if config.gp.calibrate_beta else "config",
             "held_out": checks["held_out"].summary(),
             "evaluation_reference": {
                 "reference": evaluation_reference_spec(config),
