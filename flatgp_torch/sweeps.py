@@ -25,7 +25,7 @@ from flatgp_torch.config import (
     to_dict,
 )
 
-__all__ = ["SweepPoint", "apply_point", "parse_sweep", "sweep_points"]
+__all__ = ["SweepPoint", "apply_point", "check_sweep", "parse_sweep", "sweep_points"]
 
 SweepPoint = Mapping[str, Any]
 
@@ -38,14 +38,21 @@ def parse_sweep(text: str) -> tuple[str, tuple[Any, ...]]:
             that evaluation does not read.
     """
     keys, values = parse_override(text)
-    key = ".".join(keys)
+    return check_sweep(".".join(keys), values)
+
+
+def check_sweep(key: str, values: Any) -> tuple[str, tuple[Any, ...]]:
+    """Validate one sweep ``key`` -> ``values`` (the rules of :func:`parse_sweep`)."""
+    if isinstance(values, tuple):
+        values = list(values)
     if not isinstance(values, list) or not values:
-        raise ConfigError(key, f"--sweep expects a non-empty list of values, got {text!r}")
+        raise ConfigError(key, f"--sweep expects a non-empty list of values, got {values!r}")
     if len({json.dumps(value, sort_keys=True) for value in values}) != len(values):
         raise ConfigError(key, f"--sweep values repeat: {values}")
-    if keys[0] not in keys_read_by("evaluate"):
+    section = key.split(".")[0]
+    if section not in keys_read_by("evaluate") or key.startswith("evaluation.sweeps"):
         raise ConfigError(
-            key, f"--sweep: evaluation does not read section {keys[0]!r}; it reads"
+            key, f"--sweep: evaluation does not read {key!r}; it reads the sections"
             f" {', '.join(keys_read_by('evaluate'))}"
         )  # fmt: skip
     return key, tuple(values)

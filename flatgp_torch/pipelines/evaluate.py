@@ -1,9 +1,12 @@
 r"""Evaluation pipeline: every controller on every scenario on the TRUE plant -> results, report.
 
-The grid is controller x input-bound setting x scenario (reference, :math:`\omega`) x state
-feedback x seed. With ``state_feedback = "ekf"`` the controller sees the EKF's estimate of the
-flat state from noisy sensors (one rollout per noise seed); with ``"true"`` it sees the true flat
-state (the paper's setting), which involves no randomness, so it runs once (first seed).
+The grid is sweep point x training seed x controller x input-bound setting x scenario
+(reference, :math:`\omega`) x state feedback x noise seed. Every posterior of the training run
+is evaluated (one per ``training.seeds`` entry, :mod:`~flatgp_torch.pipelines.seed_runs`), on
+every point of ``evaluation.sweeps`` (:mod:`flatgp_torch.sweeps`). With
+``state_feedback = "ekf"`` the controller sees the EKF's estimate of the flat state from noisy
+sensors (one rollout per noise seed); with ``"true"`` it sees the true flat state (the paper's
+setting), which involves no randomness, so it runs once (first seed).
 Each rollout gives one result row (keys: :data:`flatgp_torch.report.ROW_KEYS`):
 
 .. math::
@@ -14,30 +17,36 @@ Each rollout gives one result row (keys: :data:`flatgp_torch.report.ROW_KEYS`):
 
 the per-step decision time statistics (median, mean, std, 99th percentile of the controller's
 ``solve_time_s``), the number of fallbacks, the fraction of steps at which the CLF decrease
-condition (7) held on the true plant, and the fraction of steps with the input on a bound.
-All rows and traces are written at the end (``results.json``, ``results.csv``, ``report.md``,
-``figures/``), each file atomically. BLAS is pinned to one thread while the loop runs.
-Before anything runs, the memory the grid will hold (:mod:`flatgp_torch.pipelines.memory`) is
-compared with the machine's available memory; a grid that cannot fit is refused.
+condition (7) held on the true plant, the fraction of steps with the input on a bound, the
+share of steps with an active CLF slack (filters with a slack) and the input's total variation
+and RMS step (:func:`~flatgp_torch.pipelines.rollout_tasks.rollout_row`). A training run with
+``gp.calibrate_beta`` recorded a conformal :math:`\beta^{1/2}` per seed; the SOCP entries then
+use it in place of their configured ``beta_half``.
+
+The rollouts run in batches through :func:`flatgp_torch.execution.run_tasks`
+(``execution.workers`` processes of ``execution.backend``), one task per batch; the rows are
+identical for any worker count apart from the wall-clock step times. All rows and traces are
+written at the end (``results.json``, ``results.csv``, ``calibration.json``, ``report.md``,
+``figures/``), each file atomically. Before anything runs, the memory the grid will hold
+(:mod:`flatgp_torch.pipelines.memory`) is compared with the machine's available memory; a grid
+that cannot fit is refused.
 """
 
 from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig
-from flatgp_torch.control.clf import ClfDesign
-from flatgp_torch.control.controllers import Controller
+from flatgp_torch.execution import run_tasks
 from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.memory import (
@@ -46,27 +55,47 @@ from flatgp_torch.pipelines.memory import (
     estimate_memory,
 )
 from flatgp_torch.pipelines.provenance import experiment_metadata
+from flatgp_torch.pipelines.rollout_tasks import (
+    BATCH_SIZE,
+    ControllerBank,
+    RolloutOutcome,
+    RolloutSpec,
+    TaskContext,
+    batches,
+    config_json,
+    rollout_row,
+    run_batch,
+)
 from flatgp_torch.pipelines.run_warnings import evaluation_warnings
+from flatgp_torch.pipelines.seed_runs import seed_posteriors
+from flatgp_torch.report.calibration import COVERAGE_SCALES
+from flatgp_torch.report.labels import display_name
+from flatgp_torch.report.statistics import controller_errors
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
-from flatgp_torch.simulation import Rollout, simulate_batch
+from flatgp_torch.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
 
 __all__ = [
     "ControllerBank",
     "EvaluationSetup",
     "RolloutSpec",
+    "calibrated_overrides",
     "prepare_evaluation",
     "rollout_row",
     "rollout_specs",
     "run_evaluation",
 ]
 
+TrainingSeed = int | None
+
 
 @dataclass(frozen=True)
 class EvaluationSetup:
-    """Checked inputs of an evaluation: components, the posterior and where it came from.
+    """Checked inputs of an evaluation: components, the posteriors and where they came from.
 
-    ``notes`` are lines for the user (e.g. newer training runs skipped as dead or failed);
-    ``input_files`` the files the evaluation reads (kept safe from ``--overwrite``).
+    ``posterior``/``posterior_path``/``training_summary`` are those of the first training
+    seed; ``posteriors`` and ``seed_summaries`` hold every seed's. ``points`` are the sweep
+    points and ``configs`` the config of each (point index, training seed). ``notes`` are
+    lines for the user (e.g. newer training runs skipped as dead or failed).
     """
 
     components: Components
@@ -74,38 +103,72 @@ class EvaluationSetup:
     posterior_path: Path
     training_summary: dict[str, Any]
     notes: tuple[str, ...] = ()
+    posteriors: Mapping[TrainingSeed, Path] = field(default_factory=dict)
+    seed_summaries: Mapping[TrainingSeed, dict[str, Any]] = field(default_factory=dict)
+    points: tuple[SweepPoint, ...] = ({},)
+    configs: Mapping[tuple[int, TrainingSeed], ExperimentConfig] = field(default_factory=dict)
 
     @property
     def input_files(self) -> tuple[Path, ...]:
-        return (self.posterior_path, self.posterior_path.parent / SUMMARY_FILE)
+        """The files the evaluation reads (kept safe from ``--overwrite``)."""
+        paths = self.posteriors.values() or (self.posterior_path,)
+        return tuple(file for path in paths for file in (path, path.parent / SUMMARY_FILE))
 
 
-@dataclass(frozen=True)
-class RolloutSpec:
-    """One cell of the evaluation grid."""
+def _load_checked(path: Path, components: Components) -> AffinePosterior:
+    """The posterior at ``path``, checked to belong to the config's system."""
+    try:
+        posterior = load_posterior(path)
+    except (ValueError, OSError) as error:
+        raise ValueError(f"cannot load posterior {str(path)!r}: {error}") from None
+    system = experiment_metadata(posterior).get("system", {})
+    name = components.config.system.name
+    if system.get("name") != name:
+        raise ValueError(
+            f"posterior {str(path)!r} was trained on system {system.get('name')!r},"
+            f" but the config's system.name is {name!r}"
+        )
+    if posterior.state_dim != components.flat_order:
+        raise ValueError(
+            f"posterior {str(path)!r} has flat-state dimension {posterior.state_dim},"
+            f" but system {name!r} has flat order {components.flat_order}"
+        )
+    return posterior
 
-    controller_index: int
-    bounds: tuple[float, float] | None
-    kind: str
-    amplitude: float
-    omega: float
-    state_feedback: str
-    seed: int
+
+def _read_summary(posterior_path: Path) -> dict[str, Any]:
+    try:
+        summary = json.loads((posterior_path.parent / SUMMARY_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return summary if isinstance(summary, dict) else {}
+
+
+def calibrated_overrides(config: ExperimentConfig, summary: Mapping[str, Any]) -> dict[str, Any]:
+    r"""``beta_half`` of every SOCP entry set to the seed's conformal :math:`\beta^{1/2}`, if
+    its training run calibrated one (``beta_half_source == "conformal"``), else nothing."""
+    if summary.get("beta_half_source") != "conformal":
+        return {}
+    return {
+        f"controllers.{index}.params.beta_half": float(summary["beta_half"])
+        for index, entry in enumerate(config.controllers)
+        if entry.name == "socp"
+    }
 
 
 def prepare_evaluation(
     config: ExperimentConfig, posterior_path: str | Path | None = None
 ) -> EvaluationSetup:
-    """Build the components, load the posterior and check that it belongs to this system.
+    """Build the components, load every posterior and check that it belongs to this system.
 
     ``posterior_path`` defaults to the posterior of the latest complete training run of the
     config (``<runs_root>/<name>/*-train/posterior.safetensors``, or a run recorded in the
-    config's run index).
+    config's run index); every training seed of that run is evaluated.
 
     Raises:
-        ValueError: invalid config, no training run, unreadable or tampered posterior file,
-            a posterior trained on another system or flat-state dimension, or a grid whose
-            estimated memory exceeds the available memory.
+        ValueError: invalid config or sweep, no training run, unreadable or tampered posterior
+            file, a posterior trained on another system or flat-state dimension, or a grid
+            whose estimated memory exceeds the available memory.
     """
     components = build_components(config)
     notes: list[str] = []
@@ -126,32 +189,31 @@ def prepare_evaluation(
         )
     if not path.is_file():
         raise ValueError(f"posterior file {str(path)!r} does not exist")
-    try:
-        posterior = load_posterior(path)
-    except (ValueError, OSError) as error:
-        raise ValueError(f"cannot load posterior {str(path)!r}: {error}") from None
-    system = experiment_metadata(posterior).get("system", {})
-    name = config.system.name
-    if system.get("name") != name:
-        raise ValueError(
-            f"posterior {str(path)!r} was trained on system {system.get('name')!r},"
-            f" but the config's system.name is {name!r}"
+    posterior = _load_checked(path, components)
+    summary = _read_summary(path)
+    paths = seed_posteriors(path, summary)
+    posteriors = {seed: _load_checked(file, components) for seed, file in paths.items()}
+    summaries = {seed: _read_summary(file) for seed, file in paths.items()}
+    sweeps = [check_sweep(key, values) for key, values in config.evaluation.sweeps.items()]
+    points = tuple(sweep_points(sweeps))
+    configs = {
+        (index, seed): apply_point(
+            apply_point(config, calibrated_overrides(config, summaries[seed])), point
         )
-    if posterior.state_dim != components.flat_order:
-        raise ValueError(
-            f"posterior {str(path)!r} has flat-state dimension {posterior.state_dim},"
-            f" but system {name!r} has flat order {components.flat_order}"
-        )
-    diagnostics = [  # validates names and parameters; one step measures the diagnostics
-        _first_step_diagnostics(components, index, posterior)
-        for index in range(len(config.controllers))
-    ]
-    _check_memory(config, components, max(diagnostics_bytes(d) for d in diagnostics))
-    try:
-        summary = json.loads((path.parent / SUMMARY_FILE).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        summary = {}
-    return EvaluationSetup(components, posterior, path, summary, tuple(notes))
+        for index, point in enumerate(points)
+        for seed in paths
+    }
+    step_bytes = 0
+    for (_, seed), variant in configs.items():  # validates names and parameters of every point
+        variant_components = build_components(variant) if variant is not config else components
+        for index in range(len(variant.controllers)):
+            diagnostics = _first_step_diagnostics(variant_components, index, posteriors[seed])
+            step_bytes = max(step_bytes, diagnostics_bytes(diagnostics))
+    setup = EvaluationSetup(
+        components, posterior, path, summary, tuple(notes), paths, summaries, points, configs
+    )
+    _check_memory(config, components, step_bytes, len(setup_specs(setup)))
+    return setup
 
 
 def _first_step_diagnostics(
@@ -166,12 +228,14 @@ def _first_step_diagnostics(
     return dict(diagnostics)
 
 
-def _check_memory(config: ExperimentConfig, components: Components, step_bytes: int) -> None:
+def _check_memory(
+    config: ExperimentConfig, components: Components, step_bytes: int, rollouts: int
+) -> None:
     """Refuse a grid whose estimated memory exceeds the available memory."""
     evaluation = config.evaluation
     sensor_dim = components.sensor().dim if "ekf" in evaluation.state_feedback else 0
     estimate = estimate_memory(
-        rollouts=sum(1 for _ in rollout_specs(config)),
+        rollouts=rollouts,
         steps=round(evaluation.duration / evaluation.control_dt),
         batch=BATCH_SIZE,
         state_dim=components.plant.state_dim,
@@ -187,210 +251,133 @@ def _check_memory(config: ExperimentConfig, components: Components, step_bytes: 
         )
 
 
-def rollout_specs(config: ExperimentConfig) -> Iterator[RolloutSpec]:
-    """Every cell of the evaluation grid, in a fixed order."""
-    evaluation = config.evaluation
-    for index, entry in enumerate(config.controllers):
-        seeds = [s for s in evaluation.seeds if entry.seeds is None or s in entry.seeds]
-        for bounds in evaluation.input_bounds:
-            for scenario in evaluation.scenarios:
-                for omega in scenario.omegas:
-                    for feedback in evaluation.state_feedback:
-                        for seed in seeds[:1] if feedback == "true" else seeds:
-                            yield RolloutSpec(
-                                index,
-                                bounds,
-                                scenario.kind,
-                                scenario.amplitude,
-                                omega,
-                                feedback,
-                                seed,
-                            )
+def rollout_specs(
+    config: ExperimentConfig,
+    training_seeds: Sequence[TrainingSeed] = (None,),
+    points: Sequence[SweepPoint] = ({},),
+) -> Iterator[RolloutSpec]:
+    """Every cell of the evaluation grid, in a fixed order (sweep point, training seed, ...)."""
+    for point_index, point in enumerate(points):
+        evaluation = apply_point(config, point).evaluation
+        swept = tuple(point.items())
+        for training_seed in training_seeds:
+            for index, entry in enumerate(config.controllers):
+                seeds = [s for s in evaluation.seeds if entry.seeds is None or s in entry.seeds]
+                for bounds in evaluation.input_bounds:
+                    for scenario in evaluation.scenarios:
+                        for omega in scenario.omegas:
+                            for feedback in evaluation.state_feedback:
+                                for seed in seeds[:1] if feedback == "true" else seeds:
+                                    yield RolloutSpec(
+                                        index, bounds, scenario.kind, scenario.amplitude,
+                                        omega, feedback, seed, training_seed, point_index, swept,
+                                    )  # fmt: skip
 
 
-def rollout_row(label: str, spec: RolloutSpec, rollout: Rollout) -> dict[str, Any]:
-    """The result row of one rollout (see the module docstring for the metrics)."""
-    error = rollout.z_true[:, 0] - rollout.z_ref[:, 0]
-    times = np.asarray(rollout.diagnostics["solve_time_s"], dtype=np.float64)
-    u_min, u_max = spec.bounds if spec.bounds is not None else (None, None)
+def setup_specs(setup: EvaluationSetup) -> list[RolloutSpec]:
+    """The grid of ``setup``: every sweep point and training seed."""
+    config = setup.components.config
+    return list(rollout_specs(config, tuple(setup.posteriors), setup.points))
+
+
+def _trajectory_calibration(
+    specs: Sequence[RolloutSpec], outcomes: Sequence[RolloutOutcome]
+) -> dict[str, Any]:
+    """Mean coverage per k over the rollouts of each training seed (latent variance)."""
+    groups: dict[TrainingSeed, list[RolloutOutcome]] = {}
+    for spec, outcome in zip(specs, outcomes, strict=True):
+        groups.setdefault(spec.training_seed, []).append(outcome)
     return {
-        "controller": label,
-        "constrained": spec.bounds is not None,
-        "u_min": u_min,
-        "u_max": u_max,
-        "omega": spec.omega,
-        "amplitude": spec.amplitude,
-        "seed": spec.seed,
-        "state_feedback": spec.state_feedback,
-        "mean_abs_error": float(np.mean(np.abs(error))),
-        "rms_error": float(np.sqrt(np.mean(error**2))),
-        "max_abs_error": float(np.max(np.abs(error))),
-        "step_time_median_s": float(np.median(times)),
-        "step_time_mean_s": float(np.mean(times)),
-        "step_time_std_s": float(np.std(times)),
-        "step_time_p99_s": float(np.percentile(times, 99)),
-        "fallbacks": int(np.sum(rollout.diagnostics["fallback"].astype(bool))),
-        "clf_condition_rate": float(np.mean(rollout.clf_condition)),
-        "saturation_rate": float(np.mean(rollout.diagnostics["saturated"].astype(bool))),
+        str(seed): {
+            "rollouts": len(group),
+            "coverage": {
+                str(k): float(np.mean([o.calibration.coverage[k] for o in group]))
+                for k in COVERAGE_SCALES
+            },
+        }
+        for seed, group in groups.items()
     }
 
 
-def _trace(label: str, spec: RolloutSpec, rollout: Rollout) -> report.Trace:
-    u_min, u_max = spec.bounds if spec.bounds is not None else (None, None)
-    return report.Trace(
-        controller=label,
-        constrained=spec.bounds is not None,
-        omega=spec.omega,
-        amplitude=spec.amplitude,
-        seed=spec.seed,
-        state_feedback=spec.state_feedback,
-        # Copies: a view would keep the whole batch's arrays alive until the report is written.
-        t=rollout.t.copy(),
-        y=rollout.z_true[:, 0].copy(),
-        y_ref=rollout.z_ref[:, 0].copy(),
-        u=rollout.u.copy(),
-        u_min=u_min,
-        u_max=u_max,
-    )
-
-
-class ControllerBank:
-    """One controller per rollout, stepped in lockstep by :func:`simulation.simulate_batch`.
-
-    Each rollout keeps its own controller (its kind, input bounds, held input and solver
-    state), so a batched rollout equals a separate :func:`simulation.simulate` call; the plant
-    of the whole batch is integrated at once. The simulator adds no saturation of its own:
-    every controller clips its input to its bounds (``Controller.compute``). The per-step
-    diagnostics (including ``solve_time_s``, timed inside each controller's ``compute``) are
-    those of the rollout's own controller. Each controller carries its own CLF (:attr:`clfs`);
-    the simulator checks condition (7) with :attr:`clf`, which exists only while they agree.
-    """
-
-    def __init__(self, controllers: list[Controller]) -> None:
-        self.controllers = controllers
-        self.clfs = [controller.clf for controller in controllers]
-
-    @property
-    def clf(self) -> ClfDesign:
-        """The CLF of every controller of the bank (a ValueError if they differ)."""
-        first = self.clfs[0]
-        if any(clf is not first for clf in self.clfs):
-            raise ValueError("the controllers of one batch carry different CLFs")
-        return first
-
-    def reset(self) -> None:
-        for controller in self.controllers:
-            controller.reset()
-
-    def compute_batch(
-        self, t: float, z_hat: np.ndarray, references: list[Any]
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        outputs = [
-            controller.compute(t, z, reference)
-            for controller, z, reference in zip(self.controllers, z_hat, references, strict=True)
-        ]
-        keys = dict.fromkeys(key for _, diagnostics in outputs for key in diagnostics)
-        stacked = {
-            key: np.array([diagnostics.get(key) for _, diagnostics in outputs], dtype=object)
-            for key in keys
+def _calibration_record(setup: EvaluationSetup, trajectories: dict[str, Any]) -> dict[str, Any]:
+    """Per training seed: held-out and evaluation-reference calibration, the beta^(1/2) used,
+    and the coverage along the evaluation trajectories."""
+    record = {}
+    for seed, summary in setup.seed_summaries.items():
+        record[str(seed)] = {
+            "beta_half": summary.get("beta_half"),
+            "beta_half_source": summary.get("beta_half_source", "config"),
+            "held_out": summary.get("held_out", {}).get("calibration"),
+            "evaluation_reference": summary.get("evaluation_reference", {}).get("calibration"),
+            "trajectories": trajectories.get(str(seed)),
         }
-        return np.array([u for u, _ in outputs], dtype=np.float64), stacked
-
-
-#: Rollouts integrated together: large enough that the plant's RK4 costs little per rollout,
-#: small enough for a responsive progress bar and bounded memory.
-BATCH_SIZE = 48
-
-
-def _batches(specs: list[RolloutSpec]) -> Iterator[list[RolloutSpec]]:
-    """Chunks of at most :data:`BATCH_SIZE` specs sharing the state feedback (EKF or not)."""
-    for feedback in dict.fromkeys(spec.state_feedback for spec in specs):
-        group = [spec for spec in specs if spec.state_feedback == feedback]
-        for start in range(0, len(group), BATCH_SIZE):
-            yield group[start : start + BATCH_SIZE]
-
-
-def _simulate_batch(setup: EvaluationSetup, specs: list[RolloutSpec]) -> list[Rollout]:
-    components = setup.components
-    evaluation = components.config.evaluation
-    with_ekf = specs[0].state_feedback == "ekf"
-    bank = ControllerBank(
-        [components.controller(s.controller_index, setup.posterior, s.bounds) for s in specs]
-    )
-    references = [
-        reference_from_config(
-            {"kind": s.kind, "amplitude": s.amplitude, "omega": s.omega}, "evaluation.scenarios"
-        )
-        for s in specs
-    ]
-    return simulate_batch(
-        components.plant,
-        bank,
-        references,
-        duration=evaluation.duration,
-        control_dt=evaluation.control_dt,
-        sim_dt=evaluation.sim_dt,
-        sensor=components.sensor() if with_ekf else None,
-        estimators=[components.ekf(evaluation.control_dt) for _ in specs] if with_ekf else None,
-        seeds=[s.seed for s in specs],
-        input_bounds=None,  # each controller clips to its own bounds in Controller.compute
-        process_model=components.nominal
-        if with_ekf and components.config.ekf.nominal_input
-        else None,
-    )
+    return record
 
 
 def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, Any]]:
     """Run the whole grid, then write results.json/csv, report.md and figures into ``run``."""
     config = setup.components.config
-    specs = list(rollout_specs(config))
-    rows: list[dict[str, Any]] = []
-    traces: list[report.Trace] = []
-    progress = tqdm(
-        total=len(specs),
-        desc="rollouts",
-        unit="run",
-        file=sys.stderr,
-        disable=not sys.stderr.isatty(),
-        leave=False,
+    execution = config.execution
+    tasks = list(batches(setup_specs(setup)))
+    specs = [spec for task in tasks for spec in task]
+    context = TaskContext(
+        configs={key: config_json(variant) for key, variant in setup.configs.items()},
+        posteriors={seed: str(path) for seed, path in setup.posteriors.items()},
     )
-    with run.stage("rollouts"), threadpool_limits(limits=1), progress:
-        for batch in _batches(specs):
-            for spec, rollout in zip(batch, _simulate_batch(setup, batch), strict=True):
-                label = config.controllers[spec.controller_index].label
-                rows.append(rollout_row(label, spec, rollout))
-                traces.append(_trace(label, spec, rollout))
-            progress.update(len(batch))
-    context = {
+    print(
+        f"evaluate: {len(specs)} rollouts ({len(setup.posteriors)} training seed(s),"
+        f" {len(setup.points)} sweep point(s)) in {len(tasks)} batches,"
+        f" workers {execution.workers}, backend {execution.backend}",
+        file=sys.stderr,
+    )
+    with run.stage("rollouts"):
+        results = run_tasks(
+            partial(run_batch, context),
+            tasks,
+            workers=execution.workers,
+            backend=execution.backend,
+            ray_address=execution.ray_address,
+            label="rollout batches",
+        )
+    outcomes = [outcome for result in results for outcome in result]
+    rows = [outcome.row for outcome in outcomes]
+    traces = [outcome.trace for outcome in outcomes]
+    calibration = _calibration_record(setup, _trajectory_calibration(specs, outcomes))
+    context_section = {
         "config": config.output.name,
         "config_hash": run.manifest.get("config_hash"),
         "posterior": str(setup.posterior_path),
+        "training_seeds": [seed for seed in setup.posteriors if seed is not None],
         "rollouts": len(specs),
         "rollout_seconds": round(run.timings["rollouts"], 2),
+        "execution": {"workers": execution.workers, "backend": execution.backend},
         "training": setup.training_summary,
+        "calibration": calibration,
         "warnings": evaluation_warnings(config, setup.components, setup.training_summary),
     }
+    print("evaluate: writing results, report and figures", file=sys.stderr)
     with run.stage("report"):
         report.write_results(run.path, rows)
-        report.write_report(run.path, rows, traces, context)
+        run.write_json("calibration.json", calibration)
+        report.write_report(run.path, rows, traces, context_section)
     _print_summary(run, rows)
     return rows
 
 
 def _print_summary(run: RunDirectory, rows: list[dict[str, Any]]) -> None:
-    """One screen: mean tracking error and median step time per controller and setting."""
-    groups: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
-    for row in rows:
-        groups.setdefault(
-            (row["state_feedback"], row["controller"], row["constrained"]), []
-        ).append(row)
+    """One screen: mean tracking error (95% interval over training seeds, else noise seeds)
+    and median step time per controller and setting, in report order."""
     print(f"evaluation: {len(rows)} rollouts -> {run.path}")
-    print(f"{'feedback':<8} {'controller':<16} {'bounds':<7} {'mean |e|':>10} {'median step':>12}")
-    for (feedback, label, constrained), group in sorted(groups.items()):
-        error = np.mean([r["mean_abs_error"] for r in group])
-        step = np.median([r["step_time_median_s"] for r in group])
+    print(
+        f"{'feedback':<8} {'controller':<28} {'bounds':<7} {'mean |e|':>22}"
+        f" {'median step':>12} {'n':>3}"
+    )
+    for summary in controller_errors(rows):
+        interval = summary.error
+        spread = f" +- {interval.half_width:.4f}" if interval.half_width is not None else ""
         print(
-            f"{feedback:<8} {label:<16} {'yes' if constrained else 'no':<7} {error:>10.4f}"
-            f" {step * 1e6:>10.1f}us"
+            f"{summary.state_feedback:<8} {display_name(summary.controller):<28}"
+            f" {'yes' if summary.constrained else 'no':<7} {interval.mean:>12.4f}{spread:<10}"
+            f" {summary.median_step_s * 1e6:>10.1f}us {interval.n:>3}"
         )
     print(f"report: {run.path / 'report.md'}")

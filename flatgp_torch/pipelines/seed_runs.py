@@ -80,20 +80,21 @@ class SeedRun:
         }
 
 
-def seed_posteriors(posterior_path: Path, summary: Mapping[str, Any]) -> dict[int, Path]:
+def seed_posteriors(posterior_path: Path, summary: Mapping[str, Any]) -> dict[int | None, Path]:
     """Every posterior of the training run of ``posterior_path``, by training seed.
 
-    A summary without :data:`SEED_RUNS_KEY` (a single-seed run of an earlier version) gives
-    the one posterior under its recorded ``seed`` (0 if unrecorded).
+    A summary without :data:`SEED_RUNS_KEY` (a single-seed run) gives the one posterior under
+    its recorded ``seed`` (``None`` if unrecorded, as in runs of earlier versions).
 
     Raises:
         ValueError: a listed posterior file that does not exist.
     """
     listed = summary.get(SEED_RUNS_KEY)
     if not isinstance(listed, Mapping):
-        return {int(summary.get("seed", 0)): posterior_path}
+        seed = summary.get("seed")
+        return {int(seed) if isinstance(seed, int) else None: posterior_path}
     root = posterior_path.parent
-    paths = {int(seed): root / relative for seed, relative in listed.items()}
+    paths: dict[int | None, Path] = {int(seed): root / rel for seed, rel in listed.items()}
     missing = [str(path) for path in paths.values() if not path.is_file()]
     if missing:
         raise ValueError(f"{root / SUMMARY_FILE}: listed posterior {missing[0]!r} does not exist")

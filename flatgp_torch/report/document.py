@@ -86,6 +86,8 @@ class Trace:
     u: np.ndarray
     u_min: float | None = None
     u_max: float | None = None
+    training_seed: int | None = None
+    sweep: Mapping[str, object] | None = None
 
     def __post_init__(self) -> None:
         if self.state_feedback not in STATE_FEEDBACK:

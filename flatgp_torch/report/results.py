@@ -163,11 +163,12 @@ def parse_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[ResultR
     seen: dict[tuple[object, ...], int] = {}
     for index, raw in enumerate(rows):
         row = make_row(raw, f"rows.{index}") if not isinstance(raw, ResultRow) else raw
-        identity = (*row.scenario, row.controller, row.seed)
+        sweep = json.dumps(dict(row.sweep), sort_keys=True) if row.sweep is not None else None
+        identity = (*row.scenario, row.controller, row.seed, row.training_seed, sweep)
         if identity in seen:
             raise SchemaError(
                 f"rows.{index}",
-                f"duplicates rows.{seen[identity]} (same controller, scenario, seed)",
+                f"duplicates rows.{seen[identity]} (same controller, scenario, seeds, sweep)",
             )
         seen[identity] = index
         parsed.append(row)

@@ -8,7 +8,10 @@ Every error cell aggregates the runs of its (controller, scenario) over seeds
     \bar x \pm t_{0.975,\,n-1}\,\frac{s}{\sqrt n}, \qquad
     s^2 = \frac{1}{n-1}\sum_{i=1}^n (x_i - \bar x)^2,
 
-which is undefined for :math:`n = 1` (the half-width is then ``None``).
+which is undefined for :math:`n = 1` (the half-width is then ``None``). When the rows come
+from two or more training seeds (posteriors), the :math:`x_i` are the training seeds' means
+over their noise seeds (:func:`nested_interval`): the interval is over training seeds, with
+the noise seeds nested inside; otherwise the :math:`x_i` are the noise seeds' values.
 Per-step computation time is pooled over the runs :math:`r = 1..R` of a controller, each
 with the same number of steps, from their means :math:`m_r` and standard deviations
 :math:`s_r`:
@@ -39,11 +42,15 @@ from flatgp_torch.report.results import (
 
 __all__ = [
     "CONFIDENCE",
+    "ControllerError",
     "ErrorTable",
     "GuaranteeSummary",
     "SeedInterval",
     "TimeSummary",
+    "controller_errors",
     "error_tables",
+    "interval_unit",
+    "nested_interval",
     "guarantee_summaries",
     "seed_interval",
     "time_summaries",
@@ -72,6 +79,28 @@ def seed_interval(values: Sequence[float], level: float = CONFIDENCE) -> SeedInt
     quantile = stats.t.ppf(0.5 + level / 2.0, df=n - 1)
     half_width = quantile * sample.std(ddof=1) / math.sqrt(n)
     return SeedInterval(float(sample.mean()), float(half_width), n)
+
+
+def _training_seeds(rows: Sequence[Mapping[str, object]]) -> set[object]:
+    return {row.get("training_seed") for row in rows}
+
+
+def interval_unit(rows: Sequence[Mapping[str, object]]) -> str:
+    """What the intervals of ``rows`` run over: ``"training seeds"`` or ``"noise seeds"``."""
+    return "training seeds" if len(_training_seeds(rows)) >= 2 else "noise seeds"
+
+
+def nested_interval(
+    rows: Sequence[Mapping[str, object]], key: str, level: float = CONFIDENCE
+) -> SeedInterval:
+    """:func:`seed_interval` of ``key`` over training seeds (each the mean of its rows) when
+    ``rows`` hold two or more training seeds, else over the rows themselves."""
+    if len(_training_seeds(rows)) < 2:
+        return seed_interval([float(row[key]) for row in rows], level)
+    by_seed: dict[object, list[float]] = {}
+    for row in rows:
+        by_seed.setdefault(row.get("training_seed"), []).append(float(row[key]))
+    return seed_interval([float(np.mean(values)) for values in by_seed.values()], level)
 
 
 @dataclass(frozen=True)
@@ -117,7 +146,8 @@ class TimeSummary:
 
 @dataclass(frozen=True)
 class GuaranteeSummary:
-    """CLF decrease condition, fallbacks and saturation of one controller in one bound setting."""
+    """CLF decrease condition, fallbacks, saturation, slack activity and input smoothness of
+    one controller in one bound setting (``slack_active_mean`` ``None``: no slack)."""
 
     controller: str
     constrained: bool
@@ -126,6 +156,21 @@ class GuaranteeSummary:
     fallbacks: int
     saturation_mean: float
     runs: int
+    slack_active_mean: float | None = None
+    total_variation_mean: float | None = None
+    rms_delta_u_mean: float | None = None
+
+
+@dataclass(frozen=True)
+class ControllerError:
+    """Mean tracking error of one controller in one (feedback, bound) setting over all its
+    scenarios, with the :func:`nested_interval`, and its median step time."""
+
+    state_feedback: str
+    controller: str
+    constrained: bool
+    error: SeedInterval
+    median_step_s: float
 
 
 def error_tables(rows: Sequence[Mapping[str, object]]) -> list[ErrorTable]:
@@ -147,8 +192,7 @@ def error_tables(rows: Sequence[Mapping[str, object]]) -> list[ErrorTable]:
                 scenarios=tuple(sorted({scenario for scenario, _ in runs})),
                 controllers=controller_order([controller for _, controller in runs]),
                 cells={
-                    key: seed_interval([row["mean_abs_error"] for row in group])
-                    for key, group in runs.items()
+                    key: nested_interval(group, "mean_abs_error") for key, group in runs.items()
                 },
                 saturation={
                     key: float(np.mean([row["saturation_rate"] for row in group]))
@@ -220,6 +264,33 @@ def guarantee_summaries(
                 fallbacks=sum(row["fallbacks"] for row in group),
                 saturation_mean=float(np.mean([row["saturation_rate"] for row in group])),
                 runs=len(group),
+                slack_active_mean=_optional_mean(group, "slack_active_rate"),
+                total_variation_mean=_optional_mean(group, "total_variation_u"),
+                rms_delta_u_mean=_optional_mean(group, "rms_delta_u"),
             )
         )
+    return summaries
+
+
+def _optional_mean(rows: Sequence[Mapping[str, object]], key: str) -> float | None:
+    """Mean of ``key`` over the rows that have it, ``None`` if none has."""
+    values = [row[key] for row in rows if row.get(key) is not None]
+    return float(np.mean(values)) if values else None
+
+
+def controller_errors(rows: Sequence[Mapping[str, object]]) -> list[ControllerError]:
+    """:class:`ControllerError` per (state feedback, controller, bound setting), report order."""
+    clean = validate_rows(rows)
+    summaries = []
+    for feedback in STATE_FEEDBACK:
+        for (controller, constrained), group in _by_controller(clean, feedback).items():
+            summaries.append(
+                ControllerError(
+                    state_feedback=feedback,
+                    controller=controller,
+                    constrained=constrained,
+                    error=nested_interval(group, "mean_abs_error"),
+                    median_step_s=float(np.median([r["step_time_median_s"] for r in group])),
+                )
+            )
     return summaries

@@ -1,0 +1,261 @@
+r"""Rollout batches as picklable tasks for :func:`flatgp_torch.execution.run_tasks`.
+
+A task is one batch of :class:`RolloutSpec` sharing sweep point, training seed and state
+feedback, so :func:`simulation.simulate_batch` integrates it at once. The task carries only
+plain data (the config as JSON, posterior paths): each worker builds the components and the
+controllers itself (solver objects need not pickle) and caches them per config and posterior
+file, so a worker pays for them once. A task returns one :class:`RolloutOutcome` per spec.
+
+Beyond the tracking metrics of :func:`rollout_row`, each rollout measures the posterior's
+calibration along its own trajectory: :func:`flatgp_torch.report.calibration.calibration` of
+:math:`\mu, \sigma` at the true flat states and applied inputs against the plant's true flat
+input.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flatgp_torch import report
+from flatgp_torch.config import ExperimentConfig, from_dict, to_dict
+from flatgp_torch.control.clf import ClfDesign
+from flatgp_torch.control.controllers import Controller
+from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
+from flatgp_torch.report.calibration import Calibration, calibration
+from flatgp_torch.simulation import Rollout, simulate_batch
+
+__all__ = [
+    "BATCH_SIZE",
+    "SLACK_CONTROLLERS",
+    "ControllerBank",
+    "RolloutOutcome",
+    "RolloutSpec",
+    "TaskContext",
+    "batches",
+    "rollout_row",
+    "run_batch",
+    "trace",
+]
+
+#: Rollouts integrated together: large enough that the plant's RK4 costs little per rollout,
+#: small enough for responsive progress and bounded memory.
+BATCH_SIZE = 48
+#: Controller names whose decision has a CLF slack :math:`d` (``slack_active_rate``).
+SLACK_CONTROLLERS = ("socp",)
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """One cell of the evaluation grid (``sweep``: the swept keys and values of its point)."""
+
+    controller_index: int
+    bounds: tuple[float, float] | None
+    kind: str
+    amplitude: float
+    omega: float
+    state_feedback: str
+    seed: int
+    training_seed: int | None = None
+    point: int = 0
+    sweep: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class TaskContext:
+    """What every task needs, as plain data: per (sweep point, training seed) the config as
+    JSON, and per training seed the posterior file."""
+
+    configs: Mapping[tuple[int, int | None], str]
+    posteriors: Mapping[int | None, str]
+
+
+@dataclass(frozen=True)
+class RolloutOutcome:
+    """The row, the trace and the trajectory calibration of one rollout."""
+
+    row: dict[str, Any]
+    trace: report.Trace
+    calibration: Calibration
+
+
+class ControllerBank:
+    """One controller per rollout, stepped in lockstep by :func:`simulation.simulate_batch`.
+
+    Each rollout keeps its own controller (its kind, input bounds, held input and solver
+    state), so a batched rollout equals a separate :func:`simulation.simulate` call; the plant
+    of the whole batch is integrated at once. The simulator adds no saturation of its own:
+    every controller clips its input to its bounds (``Controller.compute``). The per-step
+    diagnostics (including ``solve_time_s``, timed inside each controller's ``compute``) are
+    those of the rollout's own controller. Each controller carries its own CLF (:attr:`clfs`);
+    the simulator checks condition (7) with :attr:`clf`, which exists only while they agree.
+    """
+
+    def __init__(self, controllers: list[Controller]) -> None:
+        self.controllers = controllers
+        self.clfs = [controller.clf for controller in controllers]
+
+    @property
+    def clf(self) -> ClfDesign:
+        """The CLF of every controller of the bank (a ValueError if they differ)."""
+        first = self.clfs[0]
+        if any(clf is not first for clf in self.clfs):
+            raise ValueError("the controllers of one batch carry different CLFs")
+        return first
+
+    def reset(self) -> None:
+        for controller in self.controllers:
+            controller.reset()
+
+    def compute_batch(
+        self, t: float, z_hat: np.ndarray, references: list[Any]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        outputs = [
+            controller.compute(t, z, reference)
+            for controller, z, reference in zip(self.controllers, z_hat, references, strict=True)
+        ]
+        keys = dict.fromkeys(key for _, diagnostics in outputs for key in diagnostics)
+        stacked = {
+            key: np.array([diagnostics.get(key) for _, diagnostics in outputs], dtype=object)
+            for key in keys
+        }
+        return np.array([u for u, _ in outputs], dtype=np.float64), stacked
+
+
+def batches(specs: Sequence[RolloutSpec]) -> Iterator[list[RolloutSpec]]:
+    """Chunks of at most :data:`BATCH_SIZE` specs sharing sweep point, training seed and
+    state feedback (one CLF, EKF or not), in the order of ``specs``."""
+    groups: dict[tuple[int, int | None, str], list[RolloutSpec]] = {}
+    for spec in specs:
+        groups.setdefault((spec.point, spec.training_seed, spec.state_feedback), []).append(spec)
+    for group in groups.values():
+        for start in range(0, len(group), BATCH_SIZE):
+            yield group[start : start + BATCH_SIZE]
+
+
+def rollout_row(
+    label: str, spec: RolloutSpec, rollout: Rollout, has_slack: bool = False
+) -> dict[str, Any]:
+    r"""The result row of one rollout (metrics: :mod:`flatgp_torch.pipelines.evaluate`).
+
+    Input smoothness: with :math:`\Delta u_k = u_{k+1} - u_k`,
+    ``total_variation_u`` :math:`= \sum_k |\Delta u_k|` and ``rms_delta_u``
+    :math:`= (\mathrm{mean}_k\, \Delta u_k^2)^{1/2}`; ``slack_active_rate`` (``has_slack``
+    only) is the share of steps with a positive CLF slack :math:`d`.
+    """
+    error = rollout.z_true[:, 0] - rollout.z_ref[:, 0]
+    times = np.asarray(rollout.diagnostics["solve_time_s"], dtype=np.float64)
+    delta_u = np.diff(rollout.u)
+    u_min, u_max = spec.bounds if spec.bounds is not None else (None, None)
+    slack = np.asarray(rollout.diagnostics["slack"], dtype=np.float64) if has_slack else None
+    return {
+        "controller": label,
+        "constrained": spec.bounds is not None,
+        "u_min": u_min,
+        "u_max": u_max,
+        "omega": spec.omega,
+        "amplitude": spec.amplitude,
+        "seed": spec.seed,
+        "state_feedback": spec.state_feedback,
+        "mean_abs_error": float(np.mean(np.abs(error))),
+        "rms_error": float(np.sqrt(np.mean(error**2))),
+        "max_abs_error": float(np.max(np.abs(error))),
+        "step_time_median_s": float(np.median(times)),
+        "step_time_mean_s": float(np.mean(times)),
+        "step_time_std_s": float(np.std(times)),
+        "step_time_p99_s": float(np.percentile(times, 99)),
+        "fallbacks": int(np.sum(rollout.diagnostics["fallback"].astype(bool))),
+        "clf_condition_rate": float(np.mean(rollout.clf_condition)),
+        "saturation_rate": float(np.mean(rollout.diagnostics["saturated"].astype(bool))),
+        "training_seed": spec.training_seed,
+        "sweep": dict(spec.sweep) if spec.sweep else None,
+        "slack_active_rate": float(np.mean(slack > 0.0)) if slack is not None else None,
+        "total_variation_u": float(np.sum(np.abs(delta_u))),
+        "rms_delta_u": float(np.sqrt(np.mean(delta_u**2))) if delta_u.size else 0.0,
+    }
+
+
+def trace(label: str, spec: RolloutSpec, rollout: Rollout) -> report.Trace:
+    """The plotted time series of one rollout (copies: a view would keep the batch alive)."""
+    u_min, u_max = spec.bounds if spec.bounds is not None else (None, None)
+    return report.Trace(
+        controller=label,
+        constrained=spec.bounds is not None,
+        omega=spec.omega,
+        amplitude=spec.amplitude,
+        seed=spec.seed,
+        state_feedback=spec.state_feedback,
+        t=rollout.t.copy(),
+        y=rollout.z_true[:, 0].copy(),
+        y_ref=rollout.z_ref[:, 0].copy(),
+        u=rollout.u.copy(),
+        u_min=u_min,
+        u_max=u_max,
+        training_seed=spec.training_seed,
+        sweep=dict(spec.sweep) if spec.sweep else None,
+    )
+
+
+def config_json(config: ExperimentConfig) -> str:
+    """The config as canonical JSON, the form a task carries it in."""
+    return json.dumps(to_dict(config), sort_keys=True)
+
+
+@functools.lru_cache(maxsize=64)
+def _components(config_text: str) -> Components:
+    return build_components(from_dict(json.loads(config_text)))
+
+
+@functools.lru_cache(maxsize=64)
+def _posterior(path: str) -> AffinePosterior:
+    return load_posterior(path)
+
+
+def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[RolloutOutcome]:
+    """Simulate one batch (see :func:`batches`) and measure every rollout."""
+    first = specs[0]
+    components = _components(context.configs[first.point, first.training_seed])
+    posterior = _posterior(context.posteriors[first.training_seed])
+    config = components.config
+    evaluation = config.evaluation
+    with_ekf = first.state_feedback == "ekf"
+    bank = ControllerBank(
+        [components.controller(s.controller_index, posterior, s.bounds) for s in specs]
+    )
+    references = [
+        reference_from_config(
+            {"kind": s.kind, "amplitude": s.amplitude, "omega": s.omega}, "evaluation.scenarios"
+        )
+        for s in specs
+    ]
+    rollouts = simulate_batch(
+        components.plant,
+        bank,
+        references,
+        duration=evaluation.duration,
+        control_dt=evaluation.control_dt,
+        sim_dt=evaluation.sim_dt,
+        sensor=components.sensor() if with_ekf else None,
+        estimators=[components.ekf(evaluation.control_dt) for _ in specs] if with_ekf else None,
+        seeds=[s.seed for s in specs],
+        input_bounds=None,  # each controller clips to its own bounds in Controller.compute
+        process_model=components.nominal if with_ekf and config.ekf.nominal_input else None,
+    )
+    outcomes = []
+    for spec, rollout in zip(specs, rollouts, strict=True):
+        entry = config.controllers[spec.controller_index]
+        mean, var = posterior.predict(rollout.z_true, rollout.u)
+        outcomes.append(
+            RolloutOutcome(
+                rollout_row(entry.label, spec, rollout, entry.name in SLACK_CONTROLLERS),
+                trace(entry.label, spec, rollout),
+                calibration(mean, np.sqrt(var), rollout.v_true),
+            )
+        )
+    return outcomes
