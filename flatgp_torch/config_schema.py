@@ -326,7 +326,7 @@ class EvaluationConfig:
     ``state_feedback`` ``"ekf"`` closes the loop through sensors and the EKF, ``"true"`` feeds
     the true flat state (the paper's setting; noise-free, hence run for the first seed only).
     ``sweeps`` maps dotted config keys to lists of values; the grid is repeated for every
-    point of their cartesian product (:mod:`flatgp_torch.sweeps`).
+    point of their cartesian product (:mod:`flatgp_torch.pipelines.sweeps`).
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)

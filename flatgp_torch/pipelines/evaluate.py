@@ -3,7 +3,7 @@ r"""Evaluation pipeline: every controller on every scenario on the TRUE plant ->
 The grid is sweep point x training seed x controller x input-bound setting x scenario
 (reference, :math:`\omega`) x state feedback x noise seed. Every posterior of the training run
 is evaluated (one per ``training.seeds`` entry, :mod:`~flatgp_torch.pipelines.seed_runs`), on
-every point of ``evaluation.sweeps`` (:mod:`flatgp_torch.sweeps`). With
+every point of ``evaluation.sweeps`` (:mod:`flatgp_torch.pipelines.sweeps`). With
 ``state_feedback = "ekf"`` the controller sees the EKF's estimate of the flat state from noisy
 sensors (one rollout per noise seed); with ``"true"`` it sees the true flat state (the paper's
 setting), which involves no randomness, so it runs once (first seed).
@@ -72,7 +72,7 @@ from flatgp_torch.report.calibration import COVERAGE_SCALES
 from flatgp_torch.report.labels import display_name
 from flatgp_torch.report.statistics import controller_errors
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
-from flatgp_torch.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
+from flatgp_torch.pipelines.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
 
 __all__ = [
     "ControllerBank",
