@@ -26,7 +26,16 @@ from matplotlib.figure import Figure
 
 from flatgp_torch.atomic import atomic_path
 
-__all__ = ["BandPanel", "BarSeries", "Line", "band_panels", "grouped_bar_chart", "line_plot"]
+__all__ = [
+    "BandPanel",
+    "BarSeries",
+    "Line",
+    "XYSeries",
+    "band_panels",
+    "grouped_bar_chart",
+    "line_plot",
+    "xy_plot",
+]
 
 _DPI = 100
 
@@ -192,4 +201,46 @@ def band_panels(path: Path, panels: Sequence[BandPanel], *, ylabel: str) -> Path
         ax.set_title(panel.title)
         ax.legend(fontsize="small")
         ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+@dataclass(frozen=True)
+class XYSeries:
+    """One curve of :func:`xy_plot`: markers at ``(x, y)`` joined by a line (NaN = gap)."""
+
+    label: str
+    x: np.ndarray
+    y: np.ndarray
+    color: str
+
+
+def xy_plot(
+    path: Path,
+    series: Sequence[XYSeries],
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+    log_x: bool = False,
+    diagonal: bool = False,
+) -> Path:
+    """Plot each series as markers and lines; ``diagonal`` draws the line ``y = x`` (dashed)."""
+    if not series:
+        raise ValueError("series: need at least one XYSeries")
+    fig = Figure(figsize=(6.0, 3.6))
+    ax = fig.add_subplot()
+    if diagonal:
+        values = np.concatenate([s.x for s in series])
+        low, high = float(np.nanmin(values)), float(np.nanmax(values))
+        ax.plot([low, high], [low, high], "--", color="black", label="y = x")
+    for s in series:
+        ax.plot(s.x, s.y, "o-", color=s.color, label=s.label, linewidth=1.2, markersize=4)
+    if log_x:
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize="small", ncol=2)
+    ax.grid(alpha=0.3)
     return _save(fig, path)

@@ -68,11 +68,11 @@ from flatgp_torch.pipelines.rollout_tasks import (
 )
 from flatgp_torch.pipelines.run_warnings import evaluation_warnings
 from flatgp_torch.pipelines.seed_runs import seed_posteriors
+from flatgp_torch.pipelines.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
 from flatgp_torch.report.calibration import COVERAGE_SCALES
-from flatgp_torch.report.labels import display_name
+from flatgp_torch.report.labels import display_name, plural
 from flatgp_torch.report.statistics import controller_errors
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
-from flatgp_torch.pipelines.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
 
 __all__ = [
     "ControllerBank",
@@ -325,8 +325,8 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         posteriors={seed: str(path) for seed, path in setup.posteriors.items()},
     )
     print(
-        f"evaluate: {len(specs)} rollouts ({len(setup.posteriors)} training seed(s),"
-        f" {len(setup.points)} sweep point(s)) in {len(tasks)} batches,"
+        f"evaluate: {plural(len(specs), 'rollout')} ({plural(len(setup.posteriors), 'training seed')},"
+        f" {plural(len(setup.points), 'sweep point')}) in {plural(len(tasks), 'batch')},"
         f" workers {execution.workers}, backend {execution.backend}",
         file=sys.stderr,
     )
@@ -352,6 +352,7 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "rollout_seconds": round(run.timings["rollouts"], 2),
         "execution": {"workers": execution.workers, "backend": execution.backend},
         "training": setup.training_summary,
+        "seed_summaries": {str(seed): summary for seed, summary in setup.seed_summaries.items()},
         "calibration": calibration,
         "warnings": evaluation_warnings(config, setup.components, setup.training_summary),
     }

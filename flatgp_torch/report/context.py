@@ -19,7 +19,7 @@ from flatgp_torch.report.markdown import cell_text, table
 __all__ = ["calibrated_coverage", "context_section", "training_section", "warnings_section"]
 
 #: Context keys with a section of their own.
-_OWN_SECTIONS = ("training", "warnings")
+_OWN_SECTIONS = ("training", "warnings", "seed_summaries", "calibration")
 
 
 def calibrated_coverage(beta_half: float) -> float:
@@ -89,13 +89,22 @@ def context_section(context: Mapping[str, object]) -> list[str]:
 
 
 def training_section(training: Mapping[str, object]) -> list[str]:
-    """Held-out bound coverage (every float item whose dotted key has ``coverage``), the
-    calibrated value for the item ending in ``beta_half``, then every item of ``training``."""
+    """Bound coverage of the first training seed (every float item whose dotted key ends in
+    ``coverage``) and the calibrated value for the item ending in ``beta_half``; the
+    hyperparameters and calibration of every seed have sections of their own
+    (:mod:`flatgp_torch.report.evidence`)."""
     items = _flatten(training)
-    lines = ["## Learned model: bound coverage away from the training data", ""]
+    lines = [
+        "## Bound coverage away from the training data",
+        "",
+        "How to read this: the share of points where the SOCP's bound holds for the first "
+        "training seed's posterior; every seed's coverage at k = 1, 2, 3 is in the calibration "
+        "section.",
+        "",
+    ]
     beta_half = next((v for k, v in items if k.endswith("beta_half")), None)
     for key, value in items:
-        if "coverage" in key and isinstance(value, float):
+        if key.endswith("coverage") and isinstance(value, float):
             checked = key.rpartition(".")[0] or "held-out"
             lines.append(
                 f"- `{key}`: {100 * value:.1f}% of the `{checked}` points satisfy "
@@ -106,5 +115,4 @@ def training_section(training: Mapping[str, object]) -> list[str]:
         lines.append(
             f"- a calibrated Gaussian posterior would give {100 * expected:.1f}% for beta^(1/2) = {beta_half:g}"
         )
-    lines += ["", *table(["item", "value"], [[k, cell_text(v)] for k, v in items])]
-    return lines
+    return [*lines, ""]

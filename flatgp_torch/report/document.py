@@ -24,6 +24,12 @@ from flatgp_torch.atomic import atomic_write_text
 from flatgp_torch.figures import BarSeries, Line, grouped_bar_chart, line_plot
 from flatgp_torch.report.claims import Claim, claims
 from flatgp_torch.report.context import context_section, training_section, warnings_section
+from flatgp_torch.report.evidence import (
+    calibration_section,
+    learned_model_section,
+    seed_count_note,
+    sweep_section,
+)
 from flatgp_torch.report.labels import (
     bounds_sort_key,
     bounds_text,
@@ -47,6 +53,7 @@ from flatgp_torch.report.statistics import (
     TimeSummary,
     error_tables,
     guarantee_summaries,
+    interval_unit,
     time_summaries,
 )
 
@@ -134,12 +141,14 @@ def _setting_label(constrained: bool) -> str:
     return "bounded" if constrained else "unbounded"
 
 
-def _interval_note(ns: Sequence[int]) -> str:
+def _interval_note(ns: Sequence[int], unit: str) -> str:
     counts = sorted(set(ns))
     seeds = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+    nested = " (each the mean over its noise seeds)" if unit == "training seeds" else ""
     note = (
-        "Cells: mean over seeds ± half-width of the two-sided 95% Student-t interval "
-        f"(n = {seeds} {'seed' if counts == [1] else 'seeds'} per cell)."
+        f"How to read this: each cell is the mean over {unit}{nested} ± the half-width of the "
+        f"two-sided 95% Student-t interval over them (n = {seeds} per cell); errors in the "
+        "flat output's unit, lower is better."
     )
     if counts[0] == 1:
         note += " A cell from a single seed (n = 1) has no interval and shows the mean alone."
@@ -172,7 +181,7 @@ def _saturation_note(table: ErrorTable) -> list[str]:
     ]
 
 
-def _error_section(table: ErrorTable, figures_dir: Path) -> list[str]:
+def _error_section(table: ErrorTable, figures_dir: Path, unit: str) -> list[str]:
     panel = "a" if table.bounds is None else "b"
     body = _scenario_rows(table, lambda s, c: format_interval(table.cells[s, c]))
     body.append(["average over scenarios"] + [f"{table.average(c):.4g}" for c in table.controllers])
@@ -197,7 +206,7 @@ def _error_section(table: ErrorTable, figures_dir: Path) -> list[str]:
         f"### Figure 2 ({panel}): mean absolute tracking error, {bounds_text(table.bounds)}",
         "",
         *markdown_table(["scenario", *map(display_name, table.controllers)], body),
-        _interval_note([cell.n for cell in table.cells.values()]),
+        _interval_note([cell.n for cell in table.cells.values()], unit),
         "",
         *([] if table.bounds is None else _saturation_note(table)),
         f"![Figure 2 ({panel})](figures/{name})",
@@ -222,10 +231,13 @@ def _time_section(summaries: Sequence[TimeSummary], feedback: str, figures_dir: 
                 str(s.runs),
             ]
         )
-    means = np.array([s.mean_s for s in summaries])
-    stds = np.array([s.std_s for s in summaries])
-    # A log axis cannot draw a whisker down to zero: the lower one stops at 1% of the mean.
-    whiskers = np.vstack([np.minimum(stds, 0.99 * means), stds])
+    medians = np.array([s.median_s for s in summaries])
+    whiskers = np.vstack(
+        [
+            medians - [s.median_p10_s for s in summaries],
+            [s.median_p90_s for s in summaries] - medians,
+        ]
+    )
     order = controller_order([s.controller for s in summaries])
     name = f"fig2c_time_{feedback}.png"
     grouped_bar_chart(
@@ -235,13 +247,13 @@ def _time_section(summaries: Sequence[TimeSummary], feedback: str, figures_dir: 
         ],
         series=[
             BarSeries(
-                "mean ± std per step",
-                means,
+                "median over runs, p10-p90 of the run medians",
+                medians,
                 whiskers,
                 [_color(s.controller, order) for s in summaries],
             )
         ],
-        ylabel="time per step [s], mean ± std",
+        ylabel="time per step [s], median (p10-p90)",
         title=f"Figure 2 (c): computation time ({feedback})",
         log_scale=True,
     )
@@ -250,8 +262,11 @@ def _time_section(summaries: Sequence[TimeSummary], feedback: str, figures_dir: 
         "### Figure 2 (c): computation time per control step",
         "",
         *markdown_table([*header, "median of run medians", "worst run p99", "runs"], body),
-        "Mean and std pool every step of every run (runs of equal length); the interval is "
-        "over the per-seed mean step times (none when n = 1).",
+        "How to read this: wall-clock time of the controller's decision per control step on "
+        "this machine. Mean and std pool every step of every run (runs of equal length); the "
+        "interval is over the per-seed mean step times (none when n = 1). The chart shows the "
+        "median over runs of each run's median step, whiskers from the 10th to the 90th "
+        "percentile of the run medians.",
         "",
         f"![Figure 2 (c)](figures/{name})",
         "",
@@ -267,6 +282,10 @@ def _claims_section(measured: Sequence[Claim]) -> list[str]:
     ]
 
 
+def _percent(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.1f}%"
+
+
 def _guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
     body = [
         [
@@ -274,29 +293,36 @@ def _guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
             _setting_label(s.constrained),
             f"{100 * s.clf_rate_mean:.1f}%",
             f"{100 * s.clf_rate_min:.1f}%",
+            _percent(s.slack_active_mean),
             str(s.fallbacks),
             f"{100 * s.saturation_mean:.1f}%",
+            "—" if s.total_variation_mean is None else f"{s.total_variation_mean:.3g}",
+            "—" if s.rms_delta_u_mean is None else f"{s.rms_delta_u_mean:.3g}",
             str(s.runs),
         ]
         for s in summaries
     ]
     header = ["controller", "bounds", "CLF condition (7) held: mean", "worst run"]
+    header += ["CLF slack active: mean", "solver fallbacks (total)", "steps saturated: mean"]
+    header += ["total variation of u", "RMS step of u", "runs"]
     return [
         "### Guarantee checks",
         "",
-        *markdown_table(
-            [*header, "solver fallbacks (total)", "steps saturated: mean", "runs"], body
-        ),
-        "CLF condition (7) is evaluated on the true plant at every control step.",
+        *markdown_table(header, body),
+        "How to read this: CLF condition (7) is evaluated on the true plant at every control "
+        "step (share of steps it held: mean over runs and the worst run); the slack d > 0 "
+        "marks steps where the filter relaxed the probabilistic CLF constraint (filters with "
+        "a slack only). Input smoothness, mean over runs, in the input's unit: total variation "
+        "sum |u_{k+1} - u_k| and RMS step (mean (u_{k+1} - u_k)^2)^(1/2).",
         "",
     ]
 
 
 def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) -> list[str]:
     scenarios: dict[tuple[object, ...], dict[str, Trace]] = {}
-    for trace in sorted(traces, key=lambda tr: tr.seed, reverse=True):
+    for trace in sorted(traces, key=lambda tr: (tr.training_seed or 0, tr.seed), reverse=True):
         key = (trace.bounds, trace.amplitude, trace.omega)
-        scenarios.setdefault(key, {})[trace.controller] = trace  # keeps the lowest seed
+        scenarios.setdefault(key, {})[trace.controller] = trace  # keeps the lowest seeds
     if not scenarios:
         return []
     body = []
@@ -320,6 +346,17 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
             title=title,
         )
         line_plot(
+            figures_dir / f"error_{stem}.png",
+            lines=[
+                Line(
+                    display_name(tr.controller), tr.t, tr.y - tr.y_ref, _color(tr.controller, order)
+                )
+                for tr in chosen
+            ],
+            ylabel="tracking error y - y_ref",
+            title=title,
+        )
+        line_plot(
             figures_dir / f"input_{stem}.png",
             lines=[
                 Line(display_name(tr.controller), tr.t, tr.u, _color(tr.controller, order))
@@ -329,11 +366,16 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
             ylabel="u",
             title=title,
         )
-        seeds = ", ".join(f"{display_name(tr.controller)} {tr.seed}" for tr in chosen)
+        seeds = ", ".join(
+            f"{display_name(tr.controller)} {tr.seed}"
+            + ("" if tr.training_seed is None else f" (training {tr.training_seed})")
+            for tr in chosen
+        )
         body.append(
             [
                 f"{scenario_text((amplitude, omega))}, {bounds_text(bounds)}",
                 f"[tracking](figures/tracking_{stem}.png)",
+                f"[error](figures/error_{stem}.png)",
                 f"[input](figures/input_{stem}.png)",
                 seeds,
             ]
@@ -341,7 +383,7 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
     return [
         "### Tracking and input plots",
         "",
-        *markdown_table(["scenario", "y vs y_ref", "u", "seed shown"], body),
+        *markdown_table(["scenario", "y vs y_ref", "y - y_ref", "u", "seed shown"], body),
     ]
 
 
@@ -381,18 +423,38 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     training = context.get("training")
     if isinstance(training, Mapping) and training:
         lines += training_section(training)
-    tables = error_tables(clean)
+    summaries = context.get("seed_summaries")
+    if isinstance(summaries, Mapping):
+        lines += learned_model_section(summaries)
+    calibration = context.get("calibration")
+    if isinstance(calibration, Mapping):
+        lines += calibration_section(calibration, figures_dir)
+    headline = [row for row in clean if row["sweep"] in (None, clean[0]["sweep"])]
+    if len(headline) < len(clean):
+        point = ", ".join(f"{k} = {v}" for k, v in clean[0]["sweep"].items())
+        lines += [f"The tables below are those of the first sweep point ({point}); the sweep "
+                  "is summarised in its own section at the end.", ""]  # fmt: skip
+    unit = interval_unit(headline)
+    lines += seed_count_note(headline)
+    tables = error_tables(headline)
     for feedback in STATE_FEEDBACK:
-        if not any(row["state_feedback"] == feedback for row in clean):
+        if not any(row["state_feedback"] == feedback for row in headline):
             continue
         lines += [f"## {_FEEDBACK_TITLES[feedback]}", ""]
         for table in tables:
             if table.state_feedback == feedback:
-                lines += _error_section(table, figures_dir)
-        lines += _time_section(time_summaries(clean, feedback), feedback, figures_dir)
-        lines += _claims_section(claims(clean, feedback))
-        lines += _guarantee_section(guarantee_summaries(clean, feedback))
+                lines += _error_section(table, figures_dir, unit)
+        lines += _time_section(time_summaries(headline, feedback), feedback, figures_dir)
+        lines += _claims_section(claims(headline, feedback))
+        lines += _guarantee_section(guarantee_summaries(headline, feedback))
         lines += _trace_section(
-            [t for t in traces if t.state_feedback == feedback], feedback, figures_dir
+            [
+                t
+                for t in traces
+                if t.state_feedback == feedback and t.sweep in (None, clean[0]["sweep"])
+            ],
+            feedback,
+            figures_dir,
         )
+    lines += sweep_section(clean, figures_dir)
     return atomic_write_text(run_dir / "report.md", "\n".join(lines))

@@ -18,6 +18,7 @@ __all__ = [
     "controller_order",
     "display_name",
     "format_seconds",
+    "plural",
     "scenario_text",
 ]
 
@@ -74,3 +75,11 @@ def format_seconds(seconds: float) -> str:
     if seconds < 1.0:
         return f"{seconds * 1e3:.3g} ms"
     return f"{seconds:.3g} s"
+
+
+def plural(count: int, noun: str) -> str:
+    """``1 scenario``, ``2 scenarios``, ``2 batches``: the count and the noun, plural unless
+    ``count == 1``."""
+    if count == 1:
+        return f"{count} {noun}"
+    return f"{count} {noun}es" if noun.endswith(("s", "ch", "sh", "x")) else f"{count} {noun}s"

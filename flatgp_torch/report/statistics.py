@@ -49,9 +49,9 @@ __all__ = [
     "TimeSummary",
     "controller_errors",
     "error_tables",
+    "guarantee_summaries",
     "interval_unit",
     "nested_interval",
-    "guarantee_summaries",
     "seed_interval",
     "time_summaries",
 ]
@@ -132,7 +132,11 @@ class ErrorTable:
 
 @dataclass(frozen=True)
 class TimeSummary:
-    """Figure 2 (c): per-step decision time of one controller in one bound setting."""
+    """Figure 2 (c): per-step decision time of one controller in one bound setting.
+
+    ``median_s`` is the median over runs of each run's median step time, ``median_p10_s`` and
+    ``median_p90_s`` the 10th and 90th percentiles of those run medians.
+    """
 
     controller: str
     constrained: bool
@@ -142,6 +146,8 @@ class TimeSummary:
     median_s: float
     p99_s: float
     runs: int
+    median_p10_s: float = math.nan
+    median_p90_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -241,6 +247,8 @@ def time_summaries(rows: Sequence[Mapping[str, object]], state_feedback: str) ->
                 median_s=float(np.median([row["step_time_median_s"] for row in group])),
                 p99_s=float(max(row["step_time_p99_s"] for row in group)),
                 runs=len(group),
+                median_p10_s=float(np.percentile([r["step_time_median_s"] for r in group], 10)),
+                median_p90_s=float(np.percentile([r["step_time_median_s"] for r in group], 90)),
             )
         )
     return summaries

@@ -73,6 +73,7 @@ def test_a_sweep_repeats_the_grid_per_value_and_applies_it(trained: Path, tmp_pa
     assert len(rows) == 2 * len(plain)
     values = {row["sweep"]["controllers.2.params.rho"] for row in rows}
     assert values == {1.0, 1000000.0}
+
     # rho enters only the SOCP (controllers.2): its rows change with rho, the others do not.
     def errors(controller: str, rho: float) -> list[float]:
         return [r["mean_abs_error"] for r in rows if r["controller"] == controller
@@ -88,8 +89,12 @@ def test_a_sweep_of_a_section_evaluation_does_not_read_is_one_line(
     trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     code = evaluate_main(
-        [str(QUICK), *_options(trained, "evaluation.sweeps={gp.lr: [0.1, 1.0]}"),
-         "--out", str(tmp_path / "bad")]  # fmt: skip
+        [
+            str(QUICK),
+            *_options(trained, "evaluation.sweeps={gp.lr: [0.1, 1.0]}"),
+            "--out",
+            str(tmp_path / "bad"),
+        ]
     )
     assert code == 2 and not (tmp_path / "bad" / "results.json").exists()
     (line,) = capsys.readouterr().err.strip().splitlines()

@@ -1,0 +1,249 @@
+r"""Report sections on the evidence behind the headline tables.
+
+* :func:`learned_model_section`: the learned hyperparameters of every training seed, named by
+  block and flat-state coordinate :math:`z = (y, y', y'', \dots)`, and each fit's wall time and
+  final marginal log-likelihood per data point of every restart.
+* :func:`calibration_section`: coverage of :math:`\mu \pm k\sigma` for :math:`k = 1, 2, 3`
+  against the Gaussian levels (:mod:`flatgp_torch.report.calibration`) on the held-out block,
+  the evaluation reference and along the evaluation trajectories, per training seed, with the
+  :math:`\beta^{1/2}` each seed's SOCP used, and a calibration plot.
+* :func:`sweep_section`: tracking error, CLF-condition rate and slack activity against each
+  swept config value (means over everything else at that value).
+* :func:`seed_count_note`: which controllers ran on fewer seeds than the others.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from flatgp_torch.figures import XYSeries, xy_plot
+from flatgp_torch.report.calibration import COVERAGE_SCALES, nominal_level
+from flatgp_torch.report.labels import controller_order, display_name, plural
+from flatgp_torch.report.markdown import cell_text, table
+
+__all__ = [
+    "calibration_section",
+    "coordinate_name",
+    "hyperparameter_name",
+    "learned_model_section",
+    "seed_count_note",
+    "sweep_section",
+]
+
+_SERIES_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+_CHECKS = {
+    "held_out": "held-out block",
+    "evaluation_reference": "evaluation reference (nominal LQR)",
+    "trajectories": "evaluation trajectories (mean over rollouts)",
+}
+
+
+def coordinate_name(index: int) -> str:
+    """Flat-state coordinate ``index`` of :math:`z = (y, y', y'', \\dots)`: ``y``, ``y'``, ..."""
+    return "y" + "'" * index if index < 4 else f"y^({index})"
+
+
+def hyperparameter_name(key: str) -> str:
+    """A readable name of a GPyTorch parameter path, e.g. ``alpha outputscale``."""
+    if key.startswith("likelihood"):
+        return "noise variance"
+    parts = [p for p in key.split(".") if p not in ("covar_module", "base_kernel")]
+    parts = [p.replace("_kernels", "").replace("_kernel", "") for p in parts]
+    if len(parts) >= 2 and parts[1].isdigit():  # beta_kernels.0 -> beta_0
+        parts = [f"{parts[0]}_{parts[1]}", *parts[2:]]
+    return " ".join(parts)
+
+
+def _hyperparameter_rows(hyperparameters: Mapping[str, object]) -> dict[str, float]:
+    rows: dict[str, float] = {}
+    for key, value in hyperparameters.items():
+        flat = np.ravel(np.asarray(value, dtype=np.float64))
+        name = hyperparameter_name(key)
+        if flat.size == 1:
+            rows[name] = float(flat[0])
+        else:
+            rows.update({f"{name} of {coordinate_name(i)}": float(v) for i, v in enumerate(flat)})
+    return rows
+
+
+def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list[str]:
+    """Hyperparameters (one column per training seed) and the fits' bookkeeping."""
+    if not summaries:
+        return []
+    seeds = list(summaries)
+    values = {
+        seed: _hyperparameter_rows(s.get("hyperparameters", {})) for seed, s in summaries.items()
+    }
+    names = list(dict.fromkeys(name for rows in values.values() for name in rows))
+    body = [[name, *(cell_text(values[seed].get(name)) for seed in seeds)] for name in names]
+    fits = []
+    for seed, summary in summaries.items():
+        fit = summary.get("fit", {})
+        if not isinstance(fit, Mapping):
+            continue
+        mll = ", ".join(f"{v:.4g}" for v in fit.get("final_mll_per_point", []))
+        fits.append([seed, str(fit.get("optimizer", "—")), cell_text(fit.get("wall_time_s")),
+                     cell_text(fit.get("best_restart")), mll])  # fmt: skip
+    return [
+        "## Learned model",
+        "",
+        "How to read this: the kernel hyperparameters each training seed's fit reached "
+        "(constrained values; lengthscales in the unit of their flat-state coordinate, "
+        "outputscales and the noise variance in squared flat-input units), then each fit's "
+        "wall time and final marginal log-likelihood per data point of every restart "
+        "(restarts run as one batch, so the time is the batch's).",
+        "",
+        *table(["hyperparameter", *(f"seed {seed}" for seed in seeds)], body),
+        *table(
+            [
+                "training seed",
+                "optimizer",
+                "fit time [s]",
+                "best restart",
+                "final MLL per point, per restart",
+            ],
+            fits,
+        ),
+    ]
+
+
+def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir: Path) -> list[str]:
+    """Coverage per k and set, per training seed, and the calibration plot."""
+    if not record:
+        return []
+    levels = [nominal_level(k) for k in COVERAGE_SCALES]
+    header = [
+        "training seed",
+        "samples",
+        *(f"k = {k} ({100 * lv:.1f}%)" for k, lv in zip(COVERAGE_SCALES, levels, strict=True)),
+    ]
+    bodies: dict[str, list[list[str]]] = {name: [] for name in _CHECKS}
+    series = []
+    for position, (seed, entry) in enumerate(record.items()):
+        for name in _CHECKS:
+            check = entry.get(name)
+            if not isinstance(check, Mapping):
+                continue
+            coverage = check["coverage"]
+            count = check.get("num_points", check.get("rollouts"))
+            bodies[name].append([seed, cell_text(count),
+                                 *(f"{100 * coverage[str(k)]:.1f}%" for k in COVERAGE_SCALES)])  # fmt: skip
+            color = _SERIES_COLORS[position % len(_SERIES_COLORS)]
+            series.append(XYSeries(f"seed {seed}, {name}", np.array(levels),
+                                   np.array([coverage[str(k)] for k in COVERAGE_SCALES]), color))  # fmt: skip
+    betas = ", ".join(
+        f"seed {seed}: {cell_text(e.get('beta_half'))} ({e.get('beta_half_source')})"
+        for seed, e in record.items()
+    )
+    lines = [
+        "## GP calibration",
+        "",
+        "How to read this: the share of samples with |mu - psi| <= k sigma (latent posterior "
+        "variance, no likelihood noise; psi the plant's true flat input), against the share a "
+        "calibrated Gaussian posterior gives (column headers). Below the level: the posterior "
+        "is overconfident and the SOCP's bound beta^(1/2) sigma is too tight.",
+        "",
+        f"beta^(1/2) used by the SOCP, per training seed: {betas}.",
+        "",
+    ]
+    for name, title in _CHECKS.items():
+        if bodies[name]:
+            lines += [f"### {title}", "", *table(header, bodies[name])]
+    if series:
+        xy_plot(figures_dir / "calibration.png", series, xlabel="nominal level 2 Phi(k) - 1",
+                ylabel="empirical coverage", title="GP calibration, k = 1, 2, 3", diagonal=True)  # fmt: skip
+        lines += ["![GP calibration](figures/calibration.png)", ""]
+    return lines
+
+
+_SWEPT_METRICS = {
+    "mean_abs_error": "mean |y - y_ref|",
+    "clf_condition_rate": "CLF condition (7) rate",
+    "slack_active_rate": "slack-active rate",
+}
+
+
+def sweep_section(rows: Sequence[Mapping[str, object]], figures_dir: Path) -> list[str]:
+    """Per swept key and state feedback: each metric against the swept value, per controller."""
+    swept = [r for r in rows if r.get("sweep")]
+    if not swept:
+        return []
+    keys = list(dict.fromkeys(k for r in swept for k in r["sweep"]))  # type: ignore[union-attr]
+    lines = [
+        "## Sweeps",
+        "",
+        "How to read this: every metric is the mean over all rollouts at that value of the "
+        "swept key (training seeds, noise seeds, scenarios, bound settings and the other swept "
+        "keys); a controller the key does not affect gives a flat line.",
+        "",
+    ]
+    for key in keys:
+        for feedback in dict.fromkeys(r["state_feedback"] for r in swept):
+            group = [r for r in swept if r["state_feedback"] == feedback]
+            values = sorted({r["sweep"][key] for r in group}, key=float)  # type: ignore[index]
+            controllers = controller_order([str(r["controller"]) for r in group])
+            body, figures = [], []
+            for metric, label in _SWEPT_METRICS.items():
+                series = []
+                for position, controller in enumerate(controllers):
+                    means = []
+                    for value in values:
+                        cell = [float(r[metric]) for r in group if r["controller"] == controller
+                                and r["sweep"][key] == value and r.get(metric) is not None]  # type: ignore[index]  # fmt: skip
+                        means.append(float(np.mean(cell)) if cell else np.nan)
+                    if not np.all(np.isnan(means)):
+                        color = _SERIES_COLORS[position % len(_SERIES_COLORS)]
+                        series.append(
+                            XYSeries(
+                                display_name(controller),
+                                np.array(values, dtype=float),
+                                np.array(means),
+                                color,
+                            )
+                        )
+                        body.append(
+                            [label, display_name(controller), *(cell_text(m) for m in means)]
+                        )
+                if series:
+                    name = f"sweep_{key.replace('.', '_')}_{metric}_{feedback}.png"
+                    positive = min(float(v) for v in values) > 0
+                    spread = (
+                        max(float(v) for v in values) / min(float(v) for v in values)
+                        if positive
+                        else 0
+                    )
+                    xy_plot(figures_dir / name, series, xlabel=key, ylabel=label,
+                            title=f"{label} against {key} ({feedback})", log_x=spread >= 100)  # fmt: skip
+                    figures.append(f"![{label} against {key}](figures/{name})")
+            header = ["metric", "controller", *(f"{v:g}" for v in values)]
+            lines += [f"### `{key}` ({feedback})", "", *table(header, body), *figures, ""]
+    return lines
+
+
+def seed_count_note(rows: Sequence[Mapping[str, object]]) -> list[str]:
+    """A line per controller that ran on fewer (training seed, noise seed) pairs than another."""
+    pairs: dict[str, set[tuple[object, object]]] = {}
+    for row in rows:
+        if row["state_feedback"] == "ekf":
+            pairs.setdefault(str(row["controller"]), set()).add(
+                (row.get("training_seed"), row["seed"])
+            )
+    if not pairs:
+        return []
+    most = max(len(p) for p in pairs.values())
+    notes = []
+    for controller in controller_order(list(pairs)):
+        count = len(pairs[controller])
+        if count < most:
+            training = len({t for t, _ in pairs[controller]})
+            noise = len({s for _, s in pairs[controller]})
+            notes.append(
+                f"- {display_name(controller)} ran on {plural(count, 'seed pair')} "
+                f"({plural(training, 'training seed')} x {plural(noise, 'noise seed')}), "
+                f"the others on up to {most}: its cells average fewer runs (e.g. a timing-only "
+                "entry)."
+            )
+    return ["Runs per controller (EKF in the loop):", "", *notes, ""] if notes else []
