@@ -26,6 +26,7 @@ from flatgp_torch.report.claims import Claim, claims
 from flatgp_torch.report.context import context_section, training_section, warnings_section
 from flatgp_torch.report.evidence import (
     calibration_section,
+    guarantee_section,
     learned_model_section,
     seed_count_note,
     sweep_section,
@@ -48,7 +49,6 @@ from flatgp_torch.report.results import (
 )
 from flatgp_torch.report.statistics import (
     ErrorTable,
-    GuaranteeSummary,
     SeedInterval,
     TimeSummary,
     error_tables,
@@ -147,7 +147,8 @@ def _interval_note(ns: Sequence[int], unit: str) -> str:
     nested = " (each the mean over its noise seeds)" if unit == "training seeds" else ""
     note = (
         f"How to read this: each cell is the mean over {unit}{nested} ± the half-width of the "
-        f"two-sided 95% Student-t interval over them (n = {seeds} per cell); errors in the "
+        f"two-sided 95% Student-t interval over them (n = {seeds}"
+        f" {'seed' if counts == [1] else 'seeds'} per cell); errors in the "
         "flat output's unit, lower is better."
     )
     if counts[0] == 1:
@@ -282,42 +283,6 @@ def _claims_section(measured: Sequence[Claim]) -> list[str]:
     ]
 
 
-def _percent(value: float | None) -> str:
-    return "—" if value is None else f"{100 * value:.1f}%"
-
-
-def _guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
-    body = [
-        [
-            display_name(s.controller),
-            _setting_label(s.constrained),
-            f"{100 * s.clf_rate_mean:.1f}%",
-            f"{100 * s.clf_rate_min:.1f}%",
-            _percent(s.slack_active_mean),
-            str(s.fallbacks),
-            f"{100 * s.saturation_mean:.1f}%",
-            "—" if s.total_variation_mean is None else f"{s.total_variation_mean:.3g}",
-            "—" if s.rms_delta_u_mean is None else f"{s.rms_delta_u_mean:.3g}",
-            str(s.runs),
-        ]
-        for s in summaries
-    ]
-    header = ["controller", "bounds", "CLF condition (7) held: mean", "worst run"]
-    header += ["CLF slack active: mean", "solver fallbacks (total)", "steps saturated: mean"]
-    header += ["total variation of u", "RMS step of u", "runs"]
-    return [
-        "### Guarantee checks",
-        "",
-        *markdown_table(header, body),
-        "How to read this: CLF condition (7) is evaluated on the true plant at every control "
-        "step (share of steps it held: mean over runs and the worst run); the slack d > 0 "
-        "marks steps where the filter relaxed the probabilistic CLF constraint (filters with "
-        "a slack only). Input smoothness, mean over runs, in the input's unit: total variation "
-        "sum |u_{k+1} - u_k| and RMS step (mean (u_{k+1} - u_k)^2)^(1/2).",
-        "",
-    ]
-
-
 def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) -> list[str]:
     scenarios: dict[tuple[object, ...], dict[str, Trace]] = {}
     for trace in sorted(traces, key=lambda tr: (tr.training_seed or 0, tr.seed), reverse=True):
@@ -446,7 +411,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
                 lines += _error_section(table, figures_dir, unit)
         lines += _time_section(time_summaries(headline, feedback), feedback, figures_dir)
         lines += _claims_section(claims(headline, feedback))
-        lines += _guarantee_section(guarantee_summaries(headline, feedback))
+        lines += guarantee_section(guarantee_summaries(headline, feedback))
         lines += _trace_section(
             [
                 t

@@ -9,6 +9,8 @@ r"""Report sections on the evidence behind the headline tables.
   :math:`\beta^{1/2}` each seed's SOCP used, and a calibration plot.
 * :func:`sweep_section`: tracking error, CLF-condition rate and slack activity against each
   swept config value (means over everything else at that value).
+* :func:`guarantee_section`: CLF condition (7), slack activity, fallbacks, saturation and
+  input smoothness per controller.
 * :func:`seed_count_note`: which controllers ran on fewer seeds than the others.
 """
 
@@ -23,10 +25,12 @@ from flatgp_torch.figures import XYSeries, xy_plot
 from flatgp_torch.report.calibration import COVERAGE_SCALES, nominal_level
 from flatgp_torch.report.labels import controller_order, display_name, plural
 from flatgp_torch.report.markdown import cell_text, table
+from flatgp_torch.report.statistics import GuaranteeSummary
 
 __all__ = [
     "calibration_section",
     "coordinate_name",
+    "guarantee_section",
     "hyperparameter_name",
     "learned_model_section",
     "seed_count_note",
@@ -221,6 +225,43 @@ def sweep_section(rows: Sequence[Mapping[str, object]], figures_dir: Path) -> li
             header = ["metric", "controller", *(f"{v:g}" for v in values)]
             lines += [f"### `{key}` ({feedback})", "", *table(header, body), *figures, ""]
     return lines
+
+
+def _percent(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.1f}%"
+
+
+def guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
+    """The guarantee checks of one state-feedback setting, one row per controller and bounds."""
+    body = [
+        [
+            display_name(s.controller),
+            "bounded" if s.constrained else "unbounded",
+            f"{100 * s.clf_rate_mean:.1f}%",
+            f"{100 * s.clf_rate_min:.1f}%",
+            _percent(s.slack_active_mean),
+            str(s.fallbacks),
+            f"{100 * s.saturation_mean:.1f}%",
+            "—" if s.total_variation_mean is None else f"{s.total_variation_mean:.3g}",
+            "—" if s.rms_delta_u_mean is None else f"{s.rms_delta_u_mean:.3g}",
+            str(s.runs),
+        ]
+        for s in summaries
+    ]
+    header = ["controller", "bounds", "CLF condition (7) held: mean", "worst run"]
+    header += ["CLF slack active: mean", "solver fallbacks (total)", "steps saturated: mean"]
+    header += ["total variation of u", "RMS step of u", "runs"]
+    return [
+        "### Guarantee checks",
+        "",
+        *table(header, body),
+        "How to read this: CLF condition (7) is evaluated on the true plant at every control "
+        "step (share of steps it held: mean over runs and the worst run); the slack d > 0 "
+        "marks steps where the filter relaxed the probabilistic CLF constraint (filters with "
+        "a slack only). Input smoothness, mean over runs, in the input's unit: total variation "
+        "sum |u_{k+1} - u_k| and RMS step (mean (u_{k+1} - u_k)^2)^(1/2).",
+        "",
+    ]
 
 
 def seed_count_note(rows: Sequence[Mapping[str, object]]) -> list[str]:

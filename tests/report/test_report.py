@@ -138,7 +138,8 @@ def test_report_tables_hold_means_and_half_widths(written_report: tuple[Path, st
 def test_report_single_seed_section_says_no_interval(written_report: tuple[Path, str]) -> None:
     _, markdown = written_report
     ekf = section(markdown, "ekf")
-    assert "(n = 1 seed per cell). A cell from a single seed (n = 1) has no interval" in ekf
+    assert "(n = 1 seed per cell)" in ekf
+    assert "A cell from a single seed (n = 1) has no interval" in ekf
     assert f"| A = 0.2, omega = 0.9 | {seed_error(False, 'nominal_lqr', 0.9, 0):.4g} |" in ekf
 
 
@@ -228,7 +229,7 @@ def test_bounds_never_active_are_stated_next_to_panel_b(tmp_path: Path) -> None:
     assert "Bounds never active" not in panel(markdown, "a")
     # The note sits with its table: after the interval note, before the panel's figure.
     note = bounded.index("Bounds never active")
-    assert bounded.index("Cells: mean over seeds") < note < bounded.index("![Figure 2 (b)]")
+    assert bounded.index("How to read this: each cell is the mean over noise seeds") < note < bounded.index("![Figure 2 (b)]")
 
 
 def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> None:
