@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
+import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from flatgp_torch.atomic import atomic_write_text
 from flatgp_torch.config import ExperimentConfig
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
 
@@ -43,41 +46,43 @@ def seed_directory(position: int, seed: int) -> str:
 
 
 class SeedRun:
-    """A :class:`~flatgp_torch.rundir.RunDirectory` seen from one seed's subdirectory.
+    """The directory of one training seed inside a run, usable in a worker process.
 
-    Files go to ``<run>/<directory>/``; stage times are recorded in the parent run under
-    ``"<stage> (seed <s>)"`` and read back per seed by :attr:`timings`.
+    It offers what the training pipeline uses of a
+    :class:`~flatgp_torch.rundir.RunDirectory` (``path``, ``manifest``, ``file``,
+    ``write_json``, ``stage``, ``timings``) without its lock and heartbeat, so it pickles;
+    the parent run records the seed's stage times under ``"<stage> (seed <s>)"``
+    (:meth:`record_timings`).
     """
 
-    def __init__(self, run: RunDirectory, directory: str, seed: int) -> None:
-        self.run, self.directory, self.seed = run, directory, seed
-        self.path = (run.path / directory).resolve() if directory != "." else run.path
-        self.manifest = run.manifest
-
-    def _stage_name(self, name: str) -> str:
-        return f"{name} (seed {self.seed})"
+    def __init__(self, run_path: Path, directory: str, seed: int, config_hash: str | None) -> None:
+        self.root, self.directory, self.seed = Path(run_path), directory, seed
+        self.path = self.root if directory == "." else self.root / directory
+        self.manifest: dict[str, Any] = {"config_hash": config_hash}
+        self.timings: dict[str, float] = {}
 
     def file(self, name: str) -> Path:
-        return self.run.file(name if self.directory == "." else f"{self.directory}/{name}")
+        target = self.path / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        return target
 
     def write_json(self, name: str, data: Any) -> Path:
-        return self.run.write_json(
-            name if self.directory == "." else f"{self.directory}/{name}", data
-        )
+        text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+        return atomic_write_text(self.file(name), text)
 
     @contextlib.contextmanager
     def stage(self, name: str) -> Iterator[None]:
-        with self.run.stage(self._stage_name(name)):
+        start = time.perf_counter()
+        try:
             yield
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - start
 
-    @property
-    def timings(self) -> dict[str, float]:
-        suffix = f" (seed {self.seed})"
-        return {
-            key[: -len(suffix)]: value
-            for key, value in self.run.timings.items()
-            if key.endswith(suffix)
-        }
+    def record_timings(self, run: RunDirectory, timings: Mapping[str, float]) -> None:
+        """Add this seed's stage ``timings`` to ``run`` (keys ``"<stage> (seed <s>)"``)."""
+        for name, seconds in timings.items():
+            key = f"{name} (seed {self.seed})"
+            run.timings[key] = run.timings.get(key, 0.0) + seconds
 
 
 def seed_posteriors(posterior_path: Path, summary: Mapping[str, Any]) -> dict[int | None, Path]:

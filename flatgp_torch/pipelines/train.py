@@ -28,22 +28,27 @@ both sets).
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import ExperimentConfig, KernelConfig
+from flatgp_torch.config import ExperimentConfig, KernelConfig, from_dict
 from flatgp_torch.control.controllers import make_controller
 from flatgp_torch.control.settings import FilterSettings
 from flatgp_torch.data import TrainingData, evenly_spaced_indices
+from flatgp_torch.execution import run_tasks
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.pipelines.collect import collect_training_data
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.provenance import experiment_block
+from flatgp_torch.pipelines.rollout_tasks import config_json
 from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
 from flatgp_torch.pipelines.seed_runs import (
     SEED_RUNS_KEY,
@@ -246,7 +251,8 @@ def _hyperparameters(model: Any) -> dict[str, Any]:
 
 
 def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
-    """Train one posterior per ``training.seeds`` entry (layout: :mod:`.seed_runs`).
+    """Train one posterior per ``training.seeds`` entry (layout: :mod:`.seed_runs`), the seeds
+    as parallel tasks of :func:`flatgp_torch.execution.run_tasks` (``execution`` section).
 
     Returns (and writes) the first seed's summary, extended by the list of every seed's
     posterior under :data:`~flatgp_torch.pipelines.seed_runs.SEED_RUNS_KEY`.
@@ -255,21 +261,38 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
     seeds = config.training.training_seeds
     if len(seeds) == 1:
         return train_one_posterior(setup, run)
-    summaries = [
-        train_one_posterior(
-            prepare_training(config_for_seed(config, seed)),
-            SeedRun(run, seed_directory(position, seed), seed),
+    execution = config.execution
+    task = partial(_train_seed, config_json(config), str(run.path), run.manifest.get("config_hash"))
+    with run.stage("fit seeds"):
+        results = run_tasks(
+            task,
+            list(enumerate(seeds)),
+            workers=execution.workers,
+            backend=execution.backend,
+            ray_address=execution.ray_address,
+            label="training seeds",
         )
-        for position, seed in enumerate(seeds)
-    ]
+    for position, (seed, (_, timings)) in enumerate(zip(seeds, results, strict=True)):
+        SeedRun(run.path, seed_directory(position, seed), seed, None).record_timings(run, timings)
     first = {
-        **summaries[0],
+        **results[0][0],
         SEED_RUNS_KEY: {
             str(seed): posterior_entry(position, seed) for position, seed in enumerate(seeds)
         },
     }
     run.write_json(SUMMARY_FILE, first)
     return first
+
+
+def _train_seed(
+    config_text: str, run_path: str, config_hash: str | None, task: tuple[int, int]
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """Task of :func:`run_training`: train seed ``task = (position, seed)`` into its directory;
+    return its summary and stage times."""
+    position, seed = task
+    config = config_for_seed(from_dict(json.loads(config_text)), seed)
+    seed_run = SeedRun(Path(run_path), seed_directory(position, seed), seed, config_hash)
+    return train_one_posterior(prepare_training(config), seed_run), seed_run.timings
 
 
 def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> dict[str, Any]:
