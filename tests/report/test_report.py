@@ -229,7 +229,11 @@ def test_bounds_never_active_are_stated_next_to_panel_b(tmp_path: Path) -> None:
     assert "Bounds never active" not in panel(markdown, "a")
     # The note sits with its table: after the interval note, before the panel's figure.
     note = bounded.index("Bounds never active")
-    assert bounded.index("How to read this: each cell is the mean over noise seeds") < note < bounded.index("![Figure 2 (b)]")
+    assert (
+        bounded.index("How to read this: each cell is the mean over noise seeds")
+        < note
+        < bounded.index("![Figure 2 (b)]")
+    )
 
 
 def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> None:
