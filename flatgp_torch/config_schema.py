@@ -59,6 +59,9 @@ _SEEDS = check(
     "a non-empty list of distinct integers in [0, 2^63)",
     lambda v: len(v) > 0 and min(v) >= 0 and max(v) < SEED_LIMIT and len(set(v)) == len(v),
 )
+_NON_NEGATIVE_ALL = check(
+    "a non-empty list of numbers >= 0", lambda v: len(v) > 0 and min(v) >= 0.0
+)
 _DISTINCT = check(
     "a non-empty list of distinct entries", lambda v: len(v) > 0 and len(set(v)) == len(v)
 )
@@ -327,6 +330,9 @@ class EvaluationConfig:
     the true flat state (the paper's setting; noise-free, hence run for the first seed only).
     ``sweeps`` maps dotted config keys to lists of values; the grid is repeated for every
     point of their cartesian product (:mod:`flatgp_torch.pipelines.sweeps`).
+    ``initial_state_std`` (one std per flat-state coordinate; ``null``: off) starts each
+    rollout of noise seed ``s`` at the reference's flat state plus a Gaussian offset drawn
+    from ``s`` (:func:`flatgp_torch.pipelines.rollout_tasks.initial_states`).
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
@@ -341,6 +347,7 @@ class EvaluationConfig:
         default=("ekf", "true"), metadata=_DISTINCT
     )
     sweeps: Mapping[str, tuple[Any, ...]] = field(default_factory=dict)
+    initial_state_std: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVE_ALL)
 
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)

@@ -171,6 +171,12 @@ def prepare_evaluation(
             whose estimated memory exceeds the available memory.
     """
     components = build_components(config)
+    std = config.evaluation.initial_state_std
+    if std is not None and len(std) != components.flat_order:
+        raise ValueError(
+            f"evaluation.initial_state_std: needs {components.flat_order} entries (the flat"
+            f" order of {config.system.name}), got {len(std)}"
+        )
     notes: list[str] = []
     if posterior_path is None:
         run = latest_run(

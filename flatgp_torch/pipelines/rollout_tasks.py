@@ -39,6 +39,7 @@ __all__ = [
     "RolloutSpec",
     "TaskContext",
     "batches",
+    "initial_states",
     "rollout_row",
     "run_batch",
     "trace",
@@ -202,6 +203,31 @@ def trace(label: str, spec: RolloutSpec, rollout: Rollout) -> report.Trace:
     )
 
 
+#: Second word of the random-generator seed of the initial states, so that they do not reuse
+#: the sensor-noise stream of the same noise seed.
+INITIAL_STATE_STREAM = 1
+
+
+def initial_states(
+    components: Components, references: Sequence[Any], seeds: Sequence[int]
+) -> np.ndarray | None:
+    r"""Plant states :math:`x_0 = \Phi^{-1}(z_{ref}(0) + \sigma \odot \xi)`, one per rollout,
+    with :math:`\xi \sim N(0, I)` drawn from ``default_rng((seed, INITIAL_STATE_STREAM))`` and
+    :math:`\sigma` = ``evaluation.initial_state_std`` (``None`` when it is off: the simulator
+    then starts on the reference)."""
+    std = components.config.evaluation.initial_state_std
+    if std is None:
+        return None
+    n = components.flat_order
+    states = []
+    for reference, seed in zip(references, seeds, strict=True):
+        z_ref, _ = reference.flat(0.0, n)
+        offset = np.random.default_rng((seed, INITIAL_STATE_STREAM)).normal(size=n)
+        z0 = np.asarray(z_ref, dtype=np.float64) + np.asarray(std) * offset
+        states.append(components.plant.flat_to_state(z0))
+    return np.array(states, dtype=np.float64)
+
+
 def config_json(config: ExperimentConfig) -> str:
     """The config as canonical JSON, the form a task carries it in."""
     return json.dumps(to_dict(config), sort_keys=True)
@@ -244,6 +270,7 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
         sensor=components.sensor() if with_ekf else None,
         estimators=[components.ekf(evaluation.control_dt) for _ in specs] if with_ekf else None,
         seeds=[s.seed for s in specs],
+        x0=initial_states(components, references, [s.seed for s in specs]),
         input_bounds=None,  # each controller clips to its own bounds in Controller.compute
         process_model=components.nominal if with_ekf and config.ekf.nominal_input else None,
     )
