@@ -305,6 +305,27 @@ def _trajectory_calibration(
     }
 
 
+def _bound_coverage(outcomes: Sequence[RolloutOutcome]) -> list[dict[str, Any]]:
+    """Per controller with a bound and state feedback: mean coverage of its bound on the true
+    plant over its rollouts, and the probability the bound was computed for."""
+    groups: dict[tuple[str, str], list[RolloutOutcome]] = {}
+    for outcome in outcomes:
+        if outcome.bound_coverage is not None:
+            key = (outcome.row["controller"], outcome.row["state_feedback"])
+            groups.setdefault(key, []).append(outcome)
+    return [
+        {
+            "controller": controller,
+            "state_feedback": feedback,
+            "rollouts": len(group),
+            "coverage": float(np.mean([o.bound_coverage for o in group])),
+            "worst_rollout": float(min(o.bound_coverage for o in group)),
+            "probability": group[0].bound_probability,
+        }
+        for (controller, feedback), group in groups.items()
+    ]
+
+
 def _calibration_record(setup: EvaluationSetup, trajectories: dict[str, Any]) -> dict[str, Any]:
     """Per training seed: held-out and evaluation-reference calibration, the beta^(1/2) used,
     and the coverage along the evaluation trajectories."""
@@ -349,6 +370,7 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
     rows = [outcome.row for outcome in outcomes]
     traces = [outcome.trace for outcome in outcomes]
     calibration = _calibration_record(setup, _trajectory_calibration(specs, outcomes))
+    bounds = _bound_coverage(outcomes)
     context_section = {
         "config": config.output.name,
         "config_hash": run.manifest.get("config_hash"),
@@ -360,12 +382,13 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "training": setup.training_summary,
         "seed_summaries": {str(seed): summary for seed, summary in setup.seed_summaries.items()},
         "calibration": calibration,
+        "bound_coverage": bounds,
         "warnings": evaluation_warnings(config, setup.components, setup.training_summary),
     }
     print("evaluate: writing results, report and figures", file=sys.stderr)
     with run.stage("report"):
         report.write_results(run.path, rows)
-        run.write_json("calibration.json", calibration)
+        run.write_json("calibration.json", {"posteriors": calibration, "bounds": bounds})
         report.write_report(run.path, rows, traces, context_section)
     _print_summary(run, rows)
     return rows

@@ -9,7 +9,12 @@ file, so a worker pays for them once. A task returns one :class:`RolloutOutcome`
 Beyond the tracking metrics of :func:`rollout_row`, each rollout measures the posterior's
 calibration along its own trajectory: :func:`flatgp_torch.report.calibration.calibration` of
 :math:`\mu, \sigma` at the true flat states and applied inputs against the plant's true flat
-input.
+input. A controller with a flat-input error bound :math:`c_t` (diagnostics ``bound``,
+``v_rob``: the robust LQR) also gets its empirical coverage on the true plant,
+
+.. math:: \frac1T \sum_t \mathbb 1\big[|\psi(z_t, u_t) - (v_{des,t} + v_{rob,t})| \le c_t\big],
+
+to compare with the probability :math:`\sqrt{1-\delta}` it was computed for.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ __all__ = [
     "RolloutSpec",
     "TaskContext",
     "batches",
+    "bound_coverage",
     "initial_states",
     "rollout_row",
     "run_batch",
@@ -84,6 +90,8 @@ class RolloutOutcome:
     row: dict[str, Any]
     trace: report.Trace
     calibration: Calibration
+    bound_coverage: float | None = None
+    bound_probability: float | None = None
 
 
 class ControllerBank:
@@ -275,7 +283,7 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
         process_model=components.nominal if with_ekf and config.ekf.nominal_input else None,
     )
     outcomes = []
-    for spec, rollout in zip(specs, rollouts, strict=True):
+    for spec, rollout, controller in zip(specs, rollouts, bank.controllers, strict=True):
         entry = config.controllers[spec.controller_index]
         mean, var = posterior.predict(rollout.z_true, rollout.u)
         outcomes.append(
@@ -283,6 +291,23 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
                 rollout_row(entry.label, spec, rollout, entry.name in SLACK_CONTROLLERS),
                 trace(entry.label, spec, rollout),
                 calibration(mean, np.sqrt(var), rollout.v_true),
+                bound_coverage(rollout),
+                getattr(controller, "probability", None),
             )
         )
     return outcomes
+
+
+def bound_coverage(rollout: Rollout) -> float | None:
+    """Share of steps whose true flat input lies within the controller's bound of its target
+    (module docstring); ``None`` for a controller without a bound."""
+    diagnostics = rollout.diagnostics
+    if "bound" not in diagnostics or "v_rob" not in diagnostics:
+        return None
+    bound = np.asarray(diagnostics["bound"], dtype=np.float64)
+    if not np.any(np.isfinite(bound)):  # the key of another controller of the same batch
+        return None
+    target = np.asarray(diagnostics["v_des"], dtype=np.float64) + np.asarray(
+        diagnostics["v_rob"], dtype=np.float64
+    )
+    return float(np.mean(np.abs(rollout.v_true - target) <= bound))

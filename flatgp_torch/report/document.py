@@ -25,6 +25,7 @@ from flatgp_torch.figures import BarSeries, Line, grouped_bar_chart, line_plot
 from flatgp_torch.report.claims import Claim, claims
 from flatgp_torch.report.context import context_section, training_section, warnings_section
 from flatgp_torch.report.evidence import (
+    bound_coverage_section,
     calibration_section,
     guarantee_section,
     learned_model_section,
@@ -394,6 +395,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     calibration = context.get("calibration")
     if isinstance(calibration, Mapping):
         lines += calibration_section(calibration, figures_dir)
+    lines += bound_coverage_section(context.get("bound_coverage") or [])
     headline = [row for row in clean if row["sweep"] in (None, clean[0]["sweep"])]
     if len(headline) < len(clean):
         point = ", ".join(f"{k} = {v}" for k, v in clean[0]["sweep"].items())

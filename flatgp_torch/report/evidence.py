@@ -28,6 +28,7 @@ from flatgp_torch.report.markdown import cell_text, table
 from flatgp_torch.report.statistics import GuaranteeSummary
 
 __all__ = [
+    "bound_coverage_section",
     "calibration_section",
     "coordinate_name",
     "guarantee_section",
@@ -261,6 +262,36 @@ def guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
         "a slack only). Input smoothness, mean over runs, in the input's unit: total variation "
         "sum |u_{k+1} - u_k| and RMS step (mean (u_{k+1} - u_k)^2)^(1/2).",
         "",
+    ]
+
+
+def bound_coverage_section(records: Sequence[Mapping[str, object]]) -> list[str]:
+    """Empirical coverage of each robust controller's flat-input bound on the true plant."""
+    if not records:
+        return []
+    body = [
+        [display_name(str(r["controller"])), str(r["state_feedback"]), cell_text(r["rollouts"]),
+         _percent(r["coverage"]), _percent(r["worst_rollout"]), _percent(r["probability"])]
+        for r in records
+    ]  # fmt: skip
+    return [
+        "## Robust bounds on the true plant",
+        "",
+        "How to read this: the share of control steps at which the true flat input lay within "
+        "the controller's bound c of its target v_des + v_rob (mean over rollouts and the worst "
+        "rollout), against the probability the bound was computed for.",
+        "",
+        *table(
+            [
+                "controller",
+                "feedback",
+                "rollouts",
+                "coverage: mean",
+                "worst rollout",
+                "target probability",
+            ],
+            body,
+        ),
     ]
 
 
