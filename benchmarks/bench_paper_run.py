@@ -52,9 +52,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-ray", action="store_true")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument(
+        "--compare-set",
+        dest="compare",
+        action="append",
+        default=[],
+        help="overrides of the 1-worker / 2-worker / Ray evaluations only (a smaller grid)",
+    )
+    parser.add_argument("--runs-root", help="keep the runs here (default: a temporary directory)")
     args = parser.parse_args()
     print(f"load average before: {os.getloadavg()}  usable cores: {len(os.sched_getaffinity(0))}")
-    with tempfile.TemporaryDirectory() as root:
+    with tempfile.TemporaryDirectory() as scratch:
+        root = args.runs_root or scratch
         common = [str(CONFIG), "--set", f"output.runs_root={root}"]
         common += [f"--set={o}" for o in args.overrides]
         train = _timed(train_main, [*common, "--set", "execution.workers=auto"])
@@ -64,17 +73,20 @@ def main() -> None:
         )
         print(f"workers auto: train {train:.1f} s + evaluate {evaluate:.1f} s = "
               f"{train + evaluate:.1f} s")  # fmt: skip
+        compare = [*common, *(f"--set={o}" for o in args.compare)]
         times = {}
         for workers in (1, 2):
             run = Path(root) / f"w{workers}"
-            argv = [*common, "--set", f"execution.workers={workers}", "--out", str(run)]
+            argv = [*compare, "--set", f"execution.workers={workers}", "--out", str(run)]
             times[workers] = _timed(evaluate_main, argv)
-        same = _rows(Path(root) / "w1") == _rows(Path(root) / "w2") == _rows(out)
+        same = _rows(Path(root) / "w1") == _rows(Path(root) / "w2")
+        if not args.compare:
+            same = same and _rows(Path(root) / "w1") == _rows(out)
         print(f"evaluate: 1 worker {times[1]:.1f} s, 2 workers {times[2]:.1f} s, speed-up "
               f"{times[1] / times[2]:.2f}x; rows identical: {same}")  # fmt: skip
         if not args.skip_ray and importlib.util.find_spec("ray") is not None:
             run = Path(root) / "ray"
-            argv = [*common, "--set", "execution.workers=2", "--set", "execution.backend=ray"]
+            argv = [*compare, "--set", "execution.workers=2", "--set", "execution.backend=ray"]
             ray_time = _timed(evaluate_main, [*argv, "--out", str(run)])
             print(f"evaluate on ray (2 workers): {ray_time:.1f} s, overhead "
                   f"{ray_time - times[2]:+.1f} s over local 2 workers; rows identical: "
