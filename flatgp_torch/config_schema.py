@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath, PureWindowsPath
-from typing import Literal
+from typing import Any, Literal
 
 from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
@@ -31,6 +31,7 @@ __all__ = [
     "ControllerConfig",
     "EkfConfig",
     "EvaluationConfig",
+    "ExecutionConfig",
     "ExperimentConfig",
     "GpConfig",
     "KernelConfig",
@@ -57,6 +58,9 @@ _SEED = check("in [0, 2^63)", lambda v: 0 <= v < SEED_LIMIT)
 _SEEDS = check(
     "a non-empty list of distinct integers in [0, 2^63)",
     lambda v: len(v) > 0 and min(v) >= 0 and max(v) < SEED_LIMIT and len(set(v)) == len(v),
+)
+_NON_NEGATIVE_ALL = check(
+    "a non-empty list of numbers >= 0", lambda v: len(v) > 0 and min(v) >= 0.0
 )
 _DISTINCT = check(
     "a non-empty list of distinct entries", lambda v: len(v) > 0 and len(set(v)) == len(v)
@@ -147,6 +151,10 @@ class TrainingConfig:
     simulator's true flat state and flat input, no sensor: the paper's idealised setting). The
     first is the run's main posterior; evaluation feeds the ``true`` panel the ``exact``
     posterior and the ``ekf`` panel the ``ekf`` one when the run has them.
+
+    ``seeds``, when set, trains one posterior per seed (each seed draws its own sensor noise
+    and GP initialisation) and replaces ``seed``; left out it is ``[seed]``. A run trains one
+    posterior per (training seed, target) pair.
     """
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -157,6 +165,12 @@ class TrainingConfig:
     held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
     seed: int = field(default=0, metadata=_SEED)
     targets: tuple[Literal["ekf", "exact"], ...] = field(default=("ekf",), metadata=_DISTINCT)
+    seeds: tuple[int, ...] | None = field(default=None, metadata=_SEEDS)
+
+    @property
+    def training_seeds(self) -> tuple[int, ...]:
+        """The seeds of the posteriors to train: ``seeds``, else ``(seed,)``."""
+        return self.seeds if self.seeds is not None else (self.seed,)
 
     @property
     def num_samples(self) -> int:
@@ -237,7 +251,8 @@ class GpConfig:
     marginal likelihood is kept. The default fit is L-BFGS (``lr`` is its step length); the
     comparison with Adam is in ``docs/experiments.md``. Exact Cholesky is used up to
     ``max_cholesky_size`` points (default :data:`flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`).
-    The fit runs on ``threads`` torch/BLAS threads.
+    The fit runs on ``threads`` torch/BLAS threads. ``calibrate_beta`` sets the SOCP's
+    :math:`\beta^{1/2}` from the held-out block (:mod:`flatgp_torch.report.calibration`).
     """
 
     alpha_kernel: KernelConfig = field(default_factory=KernelConfig)
@@ -250,6 +265,7 @@ class GpConfig:
     dtype: Literal["float64", "float32"] = "float64"
     max_cholesky_size: int = field(default=MAX_CHOLESKY_SIZE, metadata=at_least(1))
     threads: int = field(default=1, metadata=at_least(1))
+    calibrate_beta: bool = False
 
 
 @dataclass(frozen=True)
@@ -322,6 +338,11 @@ class EvaluationConfig:
     pitch, read as degrees (:math:`\pm 0.2618` rad; 15 rad is no pitch command).
     ``state_feedback`` ``"ekf"`` closes the loop through sensors and the EKF, ``"true"`` feeds
     the true flat state (the paper's setting; noise-free, hence run for the first seed only).
+    ``sweeps`` maps dotted config keys to lists of values; the grid is repeated for every
+    point of their cartesian product (:mod:`flatgp_torch.pipelines.sweeps`).
+    ``initial_state_std`` (one std per flat-state coordinate; ``null``: off) starts each
+    rollout of noise seed ``s`` at the reference's flat state plus a Gaussian offset drawn
+    from ``s`` (:func:`flatgp_torch.pipelines.rollout_tasks.initial_states`).
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
@@ -335,6 +356,8 @@ class EvaluationConfig:
     state_feedback: tuple[Literal["ekf", "true"], ...] = field(
         default=("ekf", "true"), metadata=_DISTINCT
     )
+    sweeps: Mapping[str, tuple[Any, ...]] = field(default_factory=dict)
+    initial_state_std: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVE_ALL)
 
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)
@@ -366,6 +389,27 @@ class OutputConfig:
                 )
 
 
+_WORKERS = check(
+    "'auto' or a positive integer",
+    lambda v: v == "auto" or (isinstance(v, int) and not isinstance(v, bool) and v >= 1),
+)
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Where the independent tasks of a run (per-seed fits, rollout batches) execute.
+
+    ``workers``: ``"auto"`` (the usable cores) or a count of processes; ``backend``:
+    ``"local"`` processes or a ``"ray"`` cluster at ``ray_address`` (``null``: the
+    ``RAY_ADDRESS`` environment variable, else a local Ray runtime). Results do not depend on
+    either (:func:`flatgp_torch.execution.run_tasks`).
+    """
+
+    workers: Any = field(default=1, metadata=_WORKERS)
+    backend: Literal["local", "ray"] = "local"
+    ray_address: str | None = None
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """The whole experiment; see the module docstring for the sections.
@@ -382,6 +426,7 @@ class ExperimentConfig:
     gp: GpConfig = field(default_factory=GpConfig)
     controllers: tuple[ControllerConfig, ...] | None = field(default=None, metadata=NON_EMPTY)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:

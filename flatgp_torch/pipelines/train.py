@@ -38,23 +38,32 @@ both sets).
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import ExperimentConfig, KernelConfig
-from flatgp_torch.control.controllers import make_controller
-from flatgp_torch.control.settings import FilterSettings
+from flatgp_torch.config import ExperimentConfig, KernelConfig, from_dict
 from flatgp_torch.data import TrainingData, evenly_spaced_indices
+from flatgp_torch.execution import run_tasks
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.gp.posterior_file import write_inverse_posterior_file
 from flatgp_torch.pipelines.collect import collect_training_data, with_targets
-from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
+from flatgp_torch.pipelines.components import Components, build_components
 from flatgp_torch.pipelines.inverse_check import inverse_check, robust_settings
+from flatgp_torch.pipelines.posterior_check import (
+    PosteriorCheck,
+    checked_beta_half,
+    evaluation_reference_rollout,
+    evaluation_reference_spec,
+)
+from flatgp_torch.pipelines.rollout_tasks import config_json
 from flatgp_torch.pipelines.run_posteriors import (
     load_inverse_posterior,
     posterior_manifest,
@@ -62,8 +71,14 @@ from flatgp_torch.pipelines.run_posteriors import (
     uses_inverse_gp,
 )
 from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
+from flatgp_torch.pipelines.seed_runs import (
+    SEED_RUNS_KEY,
+    SeedRun,
+    config_for_seed,
+    posterior_entry,
+    seed_directory,
+)
 from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
-from flatgp_torch.simulation import Rollout, simulate
 
 __all__ = [
     "PosteriorCheck",
@@ -73,6 +88,7 @@ __all__ = [
     "prepare_training",
     "run_training",
     "split_indices",
+    "train_one_posterior",
 ]
 
 
@@ -106,78 +122,6 @@ def split_indices(
     return evenly_spaced_indices(before, num_train), np.arange(before, available)
 
 
-@dataclass(frozen=True)
-class PosteriorCheck:
-    r"""The posterior against the true flat input :math:`v_i = \psi(z_i, u_i)` of the plant.
-
-    ``mean`` and ``sigma`` are the posterior's :math:`\mu(z_i, u_i)` and
-    :math:`\sigma(z_i, u_i)`, ``nominal`` the nominal model's :math:`\hat\psi(z_i, u_i)`.
-    """
-
-    t: np.ndarray
-    v_true: np.ndarray
-    mean: np.ndarray
-    sigma: np.ndarray
-    nominal: np.ndarray
-    beta_half: float
-
-    @classmethod
-    def of(
-        cls,
-        posterior: Any,
-        nominal: Any,
-        t: np.ndarray,
-        z: np.ndarray,
-        u: np.ndarray,
-        v_true: np.ndarray,
-        beta_half: float,
-    ) -> PosteriorCheck:
-        """Predict at the true flat states ``z`` (T, n) under the applied inputs ``u`` (T,)."""
-        mean, var = posterior.predict(z, u)
-        return cls(
-            t=np.asarray(t, dtype=np.float64),
-            v_true=np.asarray(v_true, dtype=np.float64),
-            mean=mean,
-            sigma=np.sqrt(np.maximum(var, 0.0)),
-            nominal=np.asarray(nominal.flat_input(z, u), dtype=np.float64),
-            beta_half=beta_half,
-        )
-
-    def summary(self) -> dict[str, Any]:
-        r"""Sample count and time span, RMSE of :math:`\mu` and of the nominal model, coverage."""
-        error = self.mean - self.v_true
-        return {
-            "num_points": int(self.t.size),
-            "t_start_s": float(self.t[0]),
-            "t_end_s": float(self.t[-1]),
-            "rmse": float(np.sqrt(np.mean(error**2))),
-            "nominal_rmse": float(np.sqrt(np.mean((self.nominal - self.v_true) ** 2))),
-            "coverage": float(np.mean(np.abs(error) <= self.beta_half * self.sigma)),
-        }
-
-
-def evaluation_reference_spec(config: ExperimentConfig) -> dict[str, Any]:
-    r"""The first evaluation reference: first scenario at its first :math:`\omega`."""
-    scenario = config.evaluation.scenarios[0]
-    return {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": scenario.omegas[0]}
-
-
-def evaluation_reference_rollout(components: Components) -> Rollout:
-    """The nominal LQR (unconstrained, true-state feedback) on the first evaluation reference."""
-    evaluation = components.config.evaluation
-    key = "evaluation.scenarios.0"
-    return simulate(
-        components.plant,
-        make_controller(
-            "nominal_lqr", clf=components.clf, nominal=components.nominal, posterior=None
-        ),
-        reference_from_config(evaluation_reference_spec(components.config), key),
-        duration=evaluation.duration,
-        control_dt=evaluation.control_dt,
-        sim_dt=evaluation.sim_dt,
-    )
-
-
 def _subset(data: TrainingData, index: np.ndarray) -> TrainingData:
     arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
     return dataclasses.replace(data, **arrays)
@@ -197,14 +141,6 @@ def _block_kernel(spec: KernelConfig, n: int) -> Any:
     else:
         base = gpytorch.kernels.MaternKernel(nu=spec.nu, **options)
     return gpytorch.kernels.ScaleKernel(base)
-
-
-def _beta_half(config: ExperimentConfig) -> float:
-    """The SOCP's beta^(1/2): the first ``socp`` entry's, else the filter default (the paper's)."""
-    for entry in config.controllers:
-        if entry.name == "socp" and "beta_half" in entry.params:
-            return float(entry.params["beta_half"])
-    return FilterSettings().beta_half
 
 
 def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
@@ -264,7 +200,52 @@ def _hyperparameters(model: Any) -> dict[str, Any]:
 
 
 def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
-    """Execute the pipeline in ``run``; return (and write) the summary."""
+    """Train one posterior per ``training.seeds`` entry (layout: :mod:`.seed_runs`), the seeds
+    as parallel tasks of :func:`flatgp_torch.execution.run_tasks` (``execution`` section).
+
+    Returns (and writes) the first seed's summary, extended by the list of every seed's
+    posterior under :data:`~flatgp_torch.pipelines.seed_runs.SEED_RUNS_KEY`.
+    """
+    config = setup.components.config
+    seeds = config.training.training_seeds
+    if len(seeds) == 1:
+        return train_one_posterior(setup, run)
+    execution = config.execution
+    task = partial(_train_seed, config_json(config), str(run.path), run.manifest.get("config_hash"))
+    with run.stage("fit seeds"):
+        results = run_tasks(
+            task,
+            list(enumerate(seeds)),
+            workers=execution.workers,
+            backend=execution.backend,
+            ray_address=execution.ray_address,
+            label="training seeds",
+        )
+    for position, (seed, (_, timings)) in enumerate(zip(seeds, results, strict=True)):
+        SeedRun(run.path, seed_directory(position, seed), seed, None).record_timings(run, timings)
+    first = {
+        **results[0][0],
+        SEED_RUNS_KEY: {
+            str(seed): posterior_entry(position, seed) for position, seed in enumerate(seeds)
+        },
+    }
+    run.write_json(SUMMARY_FILE, first)
+    return first
+
+
+def _train_seed(
+    config_text: str, run_path: str, config_hash: str | None, task: tuple[int, int]
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """Task of :func:`run_training`: train seed ``task = (position, seed)`` into its directory;
+    return its summary and stage times."""
+    position, seed = task
+    config = config_for_seed(from_dict(json.loads(config_text)), seed)
+    seed_run = SeedRun(Path(run_path), seed_directory(position, seed), seed, config_hash)
+    return train_one_posterior(prepare_training(config), seed_run), seed_run.timings
+
+
+def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> dict[str, Any]:
+    """Train the posterior of ``training.seed`` into ``run``; return (and write) its summary."""
     components = setup.components
     config = components.config
     training = config.training
@@ -305,7 +286,6 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
                     run.file(manifest[name]["inverse"]), inverse_posterior_arrays(inverse), metadata
                 )
     with run.stage("validate"), threadpool_limits(limits=1):
-        beta_half = _beta_half(config)
         rollout = evaluation_reference_rollout(components)
         samples = {
             "held_out": (held_out.t, held_out.z_true, held_out.u, held_out.v_true),
@@ -315,6 +295,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         all_checks: dict[str, dict[str, PosteriorCheck]] = {}
         for name in targets:
             posterior = load_posterior(run.file(manifest[name]["forward"]))
+            beta_half = checked_beta_half(config, posterior, with_targets(held_out, name))
             checks = {
                 key: PosteriorCheck.of(posterior, components.nominal, *arrays, beta_half)
                 for key, arrays in samples.items()
@@ -323,6 +304,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
             model, record, _ = fitted[name]
             by_targets[name] = {
                 "files": manifest[name],
+                "beta_half": beta_half,
                 **{key: check.summary() for key, check in checks.items()},
                 "fit": _fit_summary(record),
                 "hyperparameters": _hyperparameters(model),
@@ -335,10 +317,12 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
                 }
         main = by_targets[targets[0]]
         summary = {
+            "seed": training.seed,
             "num_train": data.num_points,
             "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
             "estimation_rmse": full.rmse,
-            "beta_half": beta_half,
+            "beta_half": main["beta_half"],
+            "beta_half_source": "conformal" if config.gp.calibrate_beta else "config",
             "targets": targets[0],
             "held_out": main["held_out"],
             "evaluation_reference": {
@@ -353,7 +337,7 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         if inverse_needed:
             summary["inverse_gp"] = main["inverse_gp"]
         summary["warnings"] = posterior_check_warnings(
-            {name: summary[name] for name in samples}, beta_half
+            {name: summary[name] for name in samples}, summary["beta_half"]
         )
     with run.stage("figures"):
         _figures(run, full, all_checks[targets[0]])
