@@ -46,12 +46,17 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig
 from flatgp_torch.execution import run_tasks
 from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+from flatgp_torch.pipelines.calibration_records import (
+    bound_coverage_record,
+    calibration_record,
+    posterior_key,
+    posterior_summaries,
+    trajectory_calibration,
+)
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.memory import (
     available_memory_bytes,
@@ -63,7 +68,6 @@ from flatgp_torch.pipelines.rollout_tasks import (
     BATCH_SIZE,
     ControllerBank,
     PanelFiles,
-    RolloutOutcome,
     RolloutSpec,
     TaskContext,
     batches,
@@ -75,7 +79,6 @@ from flatgp_torch.pipelines.run_posteriors import PanelModels, PosteriorSet
 from flatgp_torch.pipelines.run_warnings import evaluation_warnings
 from flatgp_torch.pipelines.seed_runs import seed_posteriors
 from flatgp_torch.pipelines.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
-from flatgp_torch.report.calibration import COVERAGE_SCALES
 from flatgp_torch.report.labels import display_name, plural
 from flatgp_torch.report.statistics import controller_errors
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
@@ -303,61 +306,6 @@ def setup_specs(setup: EvaluationSetup) -> list[RolloutSpec]:
     return list(rollout_specs(config, tuple(setup.posteriors), setup.points))
 
 
-def _trajectory_calibration(
-    specs: Sequence[RolloutSpec], outcomes: Sequence[RolloutOutcome]
-) -> dict[str, Any]:
-    """Mean coverage per k over the rollouts of each training seed (latent variance)."""
-    groups: dict[TrainingSeed, list[RolloutOutcome]] = {}
-    for spec, outcome in zip(specs, outcomes, strict=True):
-        groups.setdefault(spec.training_seed, []).append(outcome)
-    return {
-        str(seed): {
-            "rollouts": len(group),
-            "coverage": {
-                str(k): float(np.mean([o.calibration.coverage[k] for o in group]))
-                for k in COVERAGE_SCALES
-            },
-        }
-        for seed, group in groups.items()
-    }
-
-
-def _bound_coverage(outcomes: Sequence[RolloutOutcome]) -> list[dict[str, Any]]:
-    """Per controller with a bound and state feedback: mean coverage of its bound on the true
-    plant over its rollouts, and the probability the bound was computed for."""
-    groups: dict[tuple[str, str], list[RolloutOutcome]] = {}
-    for outcome in outcomes:
-        if outcome.bound_coverage is not None:
-            key = (outcome.row["controller"], outcome.row["state_feedback"])
-            groups.setdefault(key, []).append(outcome)
-    return [
-        {
-            "controller": controller,
-            "state_feedback": feedback,
-            "rollouts": len(group),
-            "coverage": float(np.mean([o.bound_coverage for o in group])),
-            "worst_rollout": float(min(o.bound_coverage for o in group)),
-            "probability": group[0].bound_probability,
-        }
-        for (controller, feedback), group in groups.items()
-    ]
-
-
-def _calibration_record(setup: EvaluationSetup, trajectories: dict[str, Any]) -> dict[str, Any]:
-    """Per training seed: held-out and evaluation-reference calibration, the beta^(1/2) used,
-    and the coverage along the evaluation trajectories."""
-    record = {}
-    for seed, summary in setup.seed_summaries.items():
-        record[str(seed)] = {
-            "beta_half": summary.get("beta_half"),
-            "beta_half_source": summary.get("beta_half_source", "config"),
-            "held_out": summary.get("held_out", {}).get("calibration"),
-            "evaluation_reference": summary.get("evaluation_reference", {}).get("calibration"),
-            "trajectories": trajectories.get(str(seed)),
-        }
-    return record
-
-
 def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, Any]]:
     """Run the whole grid, then write results.json/csv, report.md and figures into ``run``."""
     config = setup.components.config
@@ -390,8 +338,11 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
     outcomes = [outcome for result in results for outcome in result]
     rows = [outcome.row for outcome in outcomes]
     traces = [outcome.trace for outcome in outcomes]
-    calibration = _calibration_record(setup, _trajectory_calibration(specs, outcomes))
-    bounds = _bound_coverage(outcomes)
+    summaries = posterior_summaries(setup.seed_summaries)
+    keys = [posterior_key(s.training_seed, setup.models(s.training_seed, s.state_feedback).targets)
+            for s in specs]  # fmt: skip
+    calibration = calibration_record(summaries, trajectory_calibration(keys, outcomes))
+    bounds = bound_coverage_record(outcomes)
     context_section = {
         "config": config.output.name,
         "config_hash": run.manifest.get("config_hash"),
@@ -406,7 +357,7 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "rollout_seconds": round(run.timings["rollouts"], 2),
         "execution": {"workers": execution.workers, "backend": execution.backend},
         "training": setup.training_summary,
-        "seed_summaries": {str(seed): summary for seed, summary in setup.seed_summaries.items()},
+        "posterior_summaries": summaries,
         "calibration": calibration,
         "bound_coverage": bounds,
         "warnings": evaluation_warnings(config, setup.components, setup.training_summary),

@@ -19,7 +19,7 @@ from flatgp_torch.report.markdown import cell_text, table
 __all__ = ["calibrated_coverage", "context_section", "training_section", "warnings_section"]
 
 #: Context keys with a section of their own.
-_OWN_SECTIONS = ("training", "warnings", "seed_summaries", "calibration", "bound_coverage")
+_OWN_SECTIONS = ("training", "warnings", "posterior_summaries", "calibration", "bound_coverage")
 
 
 def calibrated_coverage(beta_half: float) -> float:

@@ -389,7 +389,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     training = context.get("training")
     if isinstance(training, Mapping) and training:
         lines += training_section(training)
-    summaries = context.get("seed_summaries")
+    summaries = context.get("posterior_summaries")
     if isinstance(summaries, Mapping):
         lines += learned_model_section(summaries)
     calibration = context.get("calibration")

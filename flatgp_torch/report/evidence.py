@@ -1,12 +1,13 @@
 r"""Report sections on the evidence behind the headline tables.
 
-* :func:`learned_model_section`: the learned hyperparameters of every training seed, named by
+* :func:`learned_model_section`: the learned hyperparameters of every posterior (training seed
+  and targets, ``"<seed>/<targets>"``), named by
   block and flat-state coordinate :math:`z = (y, y', y'', \dots)`, and each fit's wall time and
   final marginal log-likelihood per data point of every restart.
 * :func:`calibration_section`: coverage of :math:`\mu \pm k\sigma` for :math:`k = 1, 2, 3`
   against the Gaussian levels (:mod:`flatgp_torch.report.calibration`) on the held-out block,
-  the evaluation reference and along the evaluation trajectories, per training seed, with the
-  :math:`\beta^{1/2}` each seed's SOCP used, and a calibration plot.
+  the evaluation reference and along the evaluation trajectories that read it, per posterior,
+  with the :math:`\beta^{1/2}` of its checks, and a calibration plot.
 * :func:`sweep_section`: tracking error, CLF-condition rate and slack activity against each
   swept config value (means over everything else at that value).
 * :func:`guarantee_section`: CLF condition (7), slack activity, fallbacks, saturation and
@@ -75,7 +76,8 @@ def _hyperparameter_rows(hyperparameters: Mapping[str, object]) -> dict[str, flo
 
 
 def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list[str]:
-    """Hyperparameters (one column per training seed) and the fits' bookkeeping."""
+    """Hyperparameters (one column per posterior, named ``"<training seed>/<targets>"``) and
+    the fits' bookkeeping."""
     if not summaries:
         return []
     seeds = list(summaries)
@@ -95,16 +97,17 @@ def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list
     return [
         "## Learned model",
         "",
-        "How to read this: the kernel hyperparameters each training seed's fit reached "
+        "How to read this: the kernel hyperparameters each posterior's fit reached (posteriors "
+        "named training seed/targets) "
         "(constrained values; lengthscales in the unit of their flat-state coordinate, "
         "outputscales and the noise variance in squared flat-input units), then each fit's "
         "wall time and final marginal log-likelihood per data point of every restart "
         "(restarts run as one batch, so the time is the batch's).",
         "",
-        *table(["hyperparameter", *(f"seed {seed}" for seed in seeds)], body),
+        *table(["hyperparameter", *seeds], body),
         *table(
             [
-                "training seed",
+                "posterior",
                 "optimizer",
                 "fit time [s]",
                 "best restart",
@@ -116,12 +119,13 @@ def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list
 
 
 def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir: Path) -> list[str]:
-    """Coverage per k and set, per training seed, and the calibration plot."""
+    """Coverage per k and set, per posterior (``"<training seed>/<targets>"``), and the
+    calibration plot."""
     if not record:
         return []
     levels = [nominal_level(k) for k in COVERAGE_SCALES]
     header = [
-        "training seed",
+        "posterior (seed/targets)",
         "samples",
         *(f"k = {k} ({100 * lv:.1f}%)" for k, lv in zip(COVERAGE_SCALES, levels, strict=True)),
     ]
@@ -137,10 +141,10 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
             bodies[name].append([seed, cell_text(count),
                                  *(f"{100 * coverage[str(k)]:.1f}%" for k in COVERAGE_SCALES)])  # fmt: skip
             color = _SERIES_COLORS[position % len(_SERIES_COLORS)]
-            series.append(XYSeries(f"seed {seed}, {name}", np.array(levels),
+            series.append(XYSeries(f"{seed}, {name}", np.array(levels),
                                    np.array([coverage[str(k)] for k in COVERAGE_SCALES]), color))  # fmt: skip
     betas = ", ".join(
-        f"seed {seed}: {cell_text(e.get('beta_half'))} ({e.get('beta_half_source')})"
+        f"{seed}: {cell_text(e.get('beta_half'))} ({e.get('beta_half_source')})"
         for seed, e in record.items()
     )
     lines = [
@@ -151,7 +155,8 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
         "calibrated Gaussian posterior gives (column headers). Below the level: the posterior "
         "is overconfident and the SOCP's bound beta^(1/2) sigma is too tight.",
         "",
-        f"beta^(1/2) used by the SOCP, per training seed: {betas}.",
+        f"beta^(1/2) of each posterior's checks (the SOCP uses its training seed's main-targets"
+        f" value when calibrated): {betas}.",
         "",
     ]
     for name, title in _CHECKS.items():

@@ -5,9 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from flatgp_torch.cli import evaluate_main, train_main
+from flatgp_torch.data import TrainingData
+from flatgp_torch.gp.posterior import load_posterior
+from flatgp_torch.gp.posterior_file import read_posterior_file
+from flatgp_torch.pipelines.provenance import experiment_metadata
 from flatgp_torch.report.results import read_results
 
 REPO = Path(__file__).resolve().parents[2]
@@ -59,25 +64,26 @@ def test_every_training_seed_is_evaluated_and_rows_match_for_1_and_2_workers(
                    if r["controller"] == "closed_form" and not r["constrained"]
                    and r["state_feedback"] == "true"}  # fmt: skip
     assert closed_form[0] != closed_form[1]
-    calibration = json.loads((tmp_path / "one" / "calibration.json").read_text())
-    assert set(calibration) == {"0", "1"}
+    calibration = json.loads((tmp_path / "one" / "calibration.json").read_text())["posteriors"]
+    # One posterior per (training seed, targets); each panel's rollouts read their targets'.
+    assert set(calibration) == {"0/ekf", "0/exact", "1/ekf", "1/exact"}
     for record in calibration.values():
         coverage = record["trajectories"]["coverage"]
         assert 0.0 <= coverage["1"] <= coverage["2"] <= coverage["3"] <= 1.0
 
 
 def test_a_sweep_repeats_the_grid_per_value_and_applies_it(trained: Path, tmp_path: Path) -> None:
-    sweep = "evaluation.sweeps={controllers.2.params.rho: [1.0, 1000000.0]}"
+    sweep = "evaluation.sweeps={controllers.3.params.rho: [1.0, 1000000.0]}"
     rows = _evaluate(trained, tmp_path / "sweep", sweep)
     plain = _evaluate(trained, tmp_path / "plain")
     assert len(rows) == 2 * len(plain)
-    values = {row["sweep"]["controllers.2.params.rho"] for row in rows}
+    values = {row["sweep"]["controllers.3.params.rho"] for row in rows}
     assert values == {1.0, 1000000.0}
 
-    # rho enters only the SOCP (controllers.2): its rows change with rho, the others do not.
+    # rho enters only the SOCP (controllers.3): its rows change with rho, the others do not.
     def errors(controller: str, rho: float) -> list[float]:
         return [r["mean_abs_error"] for r in rows if r["controller"] == controller
-                and r["sweep"]["controllers.2.params.rho"] == rho]  # fmt: skip
+                and r["sweep"]["controllers.3.params.rho"] == rho]  # fmt: skip
 
     assert errors("nominal_lqr", 1.0) == errors("nominal_lqr", 1000000.0)
     assert errors("socp", 1.0) != errors("socp", 1000000.0)
@@ -109,3 +115,24 @@ def test_the_ray_backend_gives_the_rows_of_local_workers(trained: Path, tmp_path
         trained, tmp_path / "ray", "execution.workers=2", "execution.backend=ray"
     )
     assert _without_wall_clock(local) == _without_wall_clock(distributed)
+
+
+def test_each_training_seed_trains_every_target_and_each_panel_reads_its_own(
+    trained: Path, tmp_path: Path
+) -> None:
+    """Seed 1's directory holds its EKF and exact posteriors (the exact one fitted to that
+    seed's true flat states), and its ``true`` panel reads its own exact posterior."""
+    (train,) = (trained / "quick").glob("*-train")
+    seed_dir = train / "seed-1"
+    summary = json.loads((seed_dir / "summary.json").read_text())
+    assert summary["seed"] == 1 and set(summary["posteriors"]) == {"ekf", "exact"}
+    dataset = TrainingData.load(seed_dir / "dataset.npz")
+    exact, _ = read_posterior_file(seed_dir / "posterior_exact.safetensors")
+    np.testing.assert_array_equal(exact.train_inputs[:, :3], dataset.z_true)
+    metadata = experiment_metadata(load_posterior(seed_dir / "posterior_exact.safetensors"))
+    assert metadata["training"] == {"targets": "exact", "seed": 1}
+    _evaluate(trained, tmp_path / "panels")
+    text = (tmp_path / "panels" / "report.md").read_text()
+    for seed, directory in ((0, train), (1, seed_dir)):
+        assert f"| true | {directory / 'posterior_exact.safetensors'} | exact | {seed} |" in text
+        assert f"| ekf | {directory / 'posterior.safetensors'} | ekf | {seed} |" in text
