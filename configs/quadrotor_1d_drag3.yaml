@@ -46,7 +46,7 @@ controllers:                               # the paper's comparison (Figure 2), 
   - {name: closed_form}
   - {name: constrained_qp, params: {method: exact}}                        # fast path
   - {name: constrained_qp, label: constrained_qp_clarabel, params: {method: clarabel}}  # as timed in the paper
-  - {name: robust_lqr, params: {delta: 0.05, max_bound: 100.0}}           # [5]: inverse GP, ratio bound
+  - {name: robust_lqr}                     # [5]: inverse GP, ratio bound (delta 0.05, c0 100)
   - {name: robust_lqr_exact}                                               # our exact-bound variant of [5]
   - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}      # filter (17), fast path
   - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}}  # as timed in the paper

@@ -156,7 +156,9 @@ class TrainingConfig:
     num_points: int = field(default=250, metadata=at_least(2))
     held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
     seed: int = field(default=0, metadata=_SEED)
-    targets: tuple[Literal["ekf", "exact"], ...] = field(default=("ekf",), metadata=_DISTINCT)
+    targets: tuple[Literal["ekf", "exact"], ...] = field(
+        default=("ekf", "exact"), metadata=_DISTINCT
+    )
 
     @property
     def num_samples(self) -> int:
@@ -274,10 +276,10 @@ class ControllerConfig:
             object.__setattr__(self, "label", self.name)
 
 
-def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
-    """The paper's comparison: the four baselines (the robust LQR of [5] and this project's
-    exact-bound variant of it), the SOCP filter solved exactly and, for the one evaluation seed
-    ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
+def default_controllers() -> tuple[ControllerConfig, ...]:
+    """The paper's comparison: the nominal LQR, the closed form, the constrained QP and the SOCP
+    filter each through both solver paths (the exact 1-D solver and cvxpy/Clarabel, as the paper
+    timed them, on every seed), the robust LQR of [5] and this project's exact-bound variant.
 
     The SOCP parameters are the defaults of :class:`~flatgp_torch.control.settings.FilterSettings`.
     """
@@ -287,16 +289,14 @@ def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
     return (
         ControllerConfig("nominal_lqr"),
         ControllerConfig("closed_form"),
-        ControllerConfig("constrained_qp"),
+        ControllerConfig("constrained_qp", params={"method": settings.method}),
+        ControllerConfig(
+            "constrained_qp", label=f"constrained_qp_{clarabel}", params={"method": clarabel}
+        ),
         ControllerConfig("robust_lqr"),
         ControllerConfig("robust_lqr_exact"),
         ControllerConfig("socp", params={**shared, "method": settings.method}),
-        ControllerConfig(
-            "socp",
-            label=f"socp_{clarabel}",
-            params={**shared, "method": clarabel},
-            seeds=(timing_seed,),
-        ),
+        ControllerConfig("socp", label=f"socp_{clarabel}", params={**shared, "method": clarabel}),
     )
 
 
@@ -370,8 +370,8 @@ class OutputConfig:
 class ExperimentConfig:
     """The whole experiment; see the module docstring for the sections.
 
-    ``controllers`` left out (``None``) is :func:`default_controllers` with the first evaluation
-    seed as its timing seed; after construction it is always a tuple.
+    ``controllers`` left out (``None``) is :func:`default_controllers`; after construction it is
+    always a tuple.
     """
 
     system: SystemConfig = field(default_factory=SystemConfig)
@@ -386,8 +386,7 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         if self.controllers is None:
-            timing_seed = self.evaluation.seeds[0]
-            object.__setattr__(self, "controllers", default_controllers(timing_seed))
+            object.__setattr__(self, "controllers", default_controllers())
         labels = [controller.label for controller in self.controllers]
         duplicates = sorted({label for label in labels if labels.count(label) > 1})
         if duplicates:

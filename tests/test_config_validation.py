@@ -119,10 +119,9 @@ def test_the_seed_limit_is_what_numpy_and_torch_accept() -> None:
         np.array([cfg.SEED_LIMIT], dtype=np.int64)
 
 
-def test_the_default_controllers_follow_the_evaluation_seeds(tmp_path: Path) -> None:
+def test_the_default_controllers_run_on_every_evaluation_seed(tmp_path: Path) -> None:
     config = _load(tmp_path, "evaluation: {seeds: [5, 7]}")
-    timing = [entry for entry in config.controllers if entry.seeds is not None]
-    assert [entry.seeds for entry in timing] == [(5,)]
+    assert all(entry.seeds is None for entry in config.controllers)  # timed like the paper
     assert cfg.load_config(tmp_path / "c.yaml") == cfg.from_dict(cfg.to_dict(config))
 
 
@@ -133,7 +132,7 @@ def test_an_error_in_a_written_controller_names_what_the_user_wrote(tmp_path: Pa
 
 def test_defaults_come_from_their_single_owners() -> None:
     settings = FilterSettings()
-    socp = [entry for entry in cfg.default_controllers(0) if entry.name == "socp"]
+    socp = [entry for entry in cfg.default_controllers() if entry.name == "socp"]
     assert {entry.params["method"] for entry in socp} == {"exact", "clarabel"}
     for entry in socp:
         assert (entry.params["beta_half"], entry.params["rho"]) == (
@@ -158,7 +157,7 @@ def test_keys_read_by_each_stage() -> None:
 
 def test_null_controllers_are_the_default_list(tmp_path: Path) -> None:
     # found by the fuzz test: `--set controllers=` used to reach the non-empty check with None
-    assert _load(tmp_path, "", ("controllers=",)).controllers == cfg.default_controllers(0)
+    assert _load(tmp_path, "", ("controllers=",)).controllers == cfg.default_controllers()
     assert "controllers: must be a non-empty list" in _error(tmp_path, "controllers: []")
 
 
