@@ -60,8 +60,8 @@ def test_every_training_seed_is_evaluated_and_rows_match_for_1_and_2_workers(
                    and r["state_feedback"] == "true"}  # fmt: skip
     assert closed_form[0] != closed_form[1]
     calibration = json.loads((tmp_path / "one" / "calibration.json").read_text())
-    assert set(calibration) == {"0", "1"}
-    for record in calibration.values():
+    assert set(calibration["posteriors"]) == {"0", "1"}
+    for record in calibration["posteriors"].values():
         coverage = record["trajectories"]["coverage"]
         assert 0.0 <= coverage["1"] <= coverage["2"] <= coverage["3"] <= 1.0
 
