@@ -29,7 +29,7 @@ training:
   sim_dt: 0.001                            # RK4 step of the plant [s]
   num_points: 250                          # GP training points, evenly spaced before the held-out block
   held_out_fraction: 0.2                   # last share of the run held out to measure the GP
-  seed: 0                                  # sensor noise and GP initialisation seed
+  seeds: [0, 1, 2, 3, 4]                   # one posterior per seed (sensor noise, GP initialisation)
   targets: [ekf, exact]                    # posteriors: EKF estimates (main), simulator truth (paper)
 gp:
   alpha_kernel: {kind: rbf, ard: true}     # k_alpha of kernel (10): ScaleKernel(RBF(ARD))
@@ -59,5 +59,8 @@ evaluation:
   sim_dt: 0.001                            # RK4 step of the plant [s]
   seeds: [0, 1, 2]                         # sensor-noise seeds of the EKF runs
   state_feedback: [ekf, "true"]            # EKF in the loop, and the true flat state (paper)
+execution:
+  workers: auto                            # worker processes: auto = the usable cores
+  backend: local                           # local processes, or ray (execution.ray_address)
 output:
   runs_root: runs                          # directory of the run directories

@@ -133,8 +133,18 @@ STAGES: Mapping[str, tuple[str, ...]] = {
         "controllers",
         "evaluation",
         "output",
+        "execution",
     ),
-    "evaluate": ("system", "sensor", "ekf", "lqr", "controllers", "evaluation", "output"),
+    "evaluate": (
+        "system",
+        "sensor",
+        "ekf",
+        "lqr",
+        "controllers",
+        "evaluation",
+        "output",
+        "execution",
+    ),
 }
 
 

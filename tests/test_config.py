@@ -56,6 +56,8 @@ def test_defaults_equal_the_paper_config() -> None:
     Three entries say the same thing differently, so each is checked for its meaning:
     ``output.name`` is the file's stem, ``{}`` parameters are the system's own defaults (the
     plant's, not ours, is the truth), and ``sensor.indices: null`` is the whole flat state.
+    Two set the size of the run, not the experiment: the paper config repeats it over five
+    training seeds on every core; the defaults train ``training.seed`` alone on one process.
     """
     paper = cfg.to_dict(cfg.load_config(CONFIG_DIR / "quadrotor_1d.yaml"))
     defaults = cfg.to_dict(cfg.ExperimentConfig())
@@ -70,6 +72,10 @@ def test_defaults_equal_the_paper_config() -> None:
     assert paper["sensor"].pop("indices") == [0, 1, 2]
     assert defaults["sensor"].pop("indices") is None
     assert build_components(cfg.ExperimentConfig()).sensor().indices == (0, 1, 2)
+    assert paper["training"].pop("seeds") == [0, 1, 2, 3, 4]
+    assert defaults["training"].pop("seeds") is None
+    assert paper["execution"].pop("workers") == "auto"
+    assert defaults["execution"].pop("workers") == 1
     assert paper == defaults
 
 
@@ -152,7 +158,7 @@ def test_paper_config_states_the_paper_values() -> None:
         ),
         (
             {"evaluation": {"omegas": [1]}},
-            "evaluation.omegas: unknown key 'omegas' (valid: control_dt, duration, input_bounds, scenarios, seeds, sim_dt, state_feedback)",
+            "evaluation.omegas: unknown key 'omegas' (valid: control_dt, duration, initial_state_std, input_bounds, scenarios, seeds, sim_dt, state_feedback, sweeps)",
         ),
         ({"controllers": [{"label": "x"}]}, "controllers.0: missing required key(s) ['name']"),
         (
