@@ -16,11 +16,14 @@ The first entry is the run's *main* posterior, ``posterior.safetensors`` (the fi
 
 The evaluation feeds each state-feedback panel the posterior of its own setting
 (:data:`PANEL_TARGETS`: ``true`` reads the ``exact`` posterior, ``ekf`` the ``ekf`` one) when
-the run has it, else the main one. ``evaluate.py --posterior PATH`` chooses the training run
-(the directory of ``PATH``, whose ``summary.json`` lists the siblings) instead of the latest one,
-and ``PATH`` is the main posterior (the one of the panels whose targets the run lacks); a file
-without a ``summary.json`` beside it serves every panel. To evaluate every panel with one
-posterior, train with one entry in ``training.targets``.
+the run has it, else the main one. These files exist once per training seed
+(:mod:`~flatgp_torch.pipelines.seed_runs`: the first seed's at the top of the run, seed ``s``'s
+in ``seed-<s>/``, each directory with its own ``summary.json``); the evaluation builds one
+:class:`PosteriorSet` per seed. ``evaluate.py --posterior PATH`` chooses the training run (the
+directory of ``PATH``, whose ``summary.json`` lists the siblings and the seeds) instead of the
+latest one: a file at the top of a run evaluates every training seed of it, a file in
+``seed-<s>/`` that seed alone, and a file without a ``summary.json`` beside it serves every panel
+alone. To evaluate every panel with one posterior, train with one entry in ``training.targets``.
 """
 
 from __future__ import annotations

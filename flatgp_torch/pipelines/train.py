@@ -24,7 +24,15 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    the nominal model, for scale) and the coverage
 
    .. math:: \frac{1}{M} \sum_{i=1}^M \mathbb 1\big[|\mu(z_i, u_i) - v_i| \le
-       \beta^{1/2} \sigma(z_i, u_i)\big], \qquad \beta^{1/2} = \text{the SOCP's beta\_half}.
+       \beta^{1/2} \sigma(z_i, u_i)\big], \qquad \beta^{1/2} = \text{the SOCP's beta\_half}
+
+   (or, with ``gp.calibrate_beta``, the posterior's split-conformal value on the held-out block
+   of its own targets: :func:`~flatgp_torch.pipelines.posterior_check.checked_beta_half`).
+
+Steps 1-4 run once per entry of ``training.seeds`` (each seed draws its own sensor noise and
+GP initialisation), the seeds as parallel tasks of :func:`flatgp_torch.execution.run_tasks`:
+a run holds one posterior per (training seed, target) pair, the first seed's at the top of the
+run directory and seed ``s``'s in ``seed-<s>/`` (layout: :mod:`~flatgp_torch.pipelines.seed_runs`).
 
 Every posterior gets both checks (the main one at the top level of the summary, the others
 under ``by_targets``), every inverse GP the :mod:`~flatgp_torch.pipelines.inverse_check` on the

@@ -407,6 +407,9 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     lines += [
         "## The paper's claims: verdicts",
         "",
+        f"How to read this: every number is computed from the cells of the tables below (each "
+        f"the mean over {unit}); a verdict's reason states the comparison it rests on.",
+        "",
         *verdict_table({f"{f} feedback": claims(headline, f) for f in settings}),
     ]
     tables = error_tables(headline)
