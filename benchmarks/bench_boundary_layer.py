@@ -11,6 +11,9 @@ and the mean tracking error, averaged over the references.
 Usage::
 
     python benchmarks/bench_boundary_layer.py RUN_DIR [--eps 0 0.01 0.1 1] [--targets exact]
+
+``RUN_DIR`` is a training run (its first training seed's models) or one of its ``seed-<s>/``
+directories (that seed's models; the config is the run's).
 """
 
 from __future__ import annotations
@@ -33,11 +36,12 @@ from flatgp_torch.simulation import simulate
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path, help="a training run directory")
+    parser.add_argument("run", type=Path, help="a training run or seed directory")
     parser.add_argument("--eps", type=float, nargs="+", default=[0.0, 0.01, 0.1, 1.0])
     parser.add_argument("--targets", default="exact", help="training targets of the models")
     args = parser.parse_args()
-    config = load_config(args.run / "config.yaml")
+    config_file = args.run / "config.yaml"
+    config = load_config(config_file if config_file.is_file() else args.run.parent / "config.yaml")
     components = build_components(config)
     files = json.loads((args.run / SUMMARY_FILE).read_text())["posteriors"][args.targets]
     models = {

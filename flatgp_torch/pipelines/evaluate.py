@@ -24,8 +24,9 @@ the per-step decision time statistics (median, mean, std, 99th percentile of the
 condition (7) held on the true plant, the fraction of steps with the input on a bound, the
 share of steps with an active CLF slack (filters with a slack) and the input's total variation
 and RMS step (:func:`~flatgp_torch.pipelines.rollout_tasks.rollout_row`). A training run with
-``gp.calibrate_beta`` recorded a conformal :math:`\beta^{1/2}` per seed; the SOCP entries then
-use it in place of their configured ``beta_half``.
+``gp.calibrate_beta`` recorded a conformal :math:`\beta^{1/2}` per posterior; the SOCP entries
+of a training seed then use that of its main (first) targets in both panels, in place of their
+configured ``beta_half``.
 
 The rollouts run in batches through :func:`flatgp_torch.execution.run_tasks`
 (``execution.workers`` processes of ``execution.backend``), one task per batch; the rows are
@@ -163,8 +164,9 @@ def _read_summary(posterior_path: Path) -> dict[str, Any]:
 
 
 def calibrated_overrides(config: ExperimentConfig, summary: Mapping[str, Any]) -> dict[str, Any]:
-    r"""``beta_half`` of every SOCP entry set to the seed's conformal :math:`\beta^{1/2}`, if
-    its training run calibrated one (``beta_half_source == "conformal"``), else nothing."""
+    r"""``beta_half`` of every SOCP entry set to the seed's conformal :math:`\beta^{1/2}` (that of
+    its main targets, the top of ``summary``), if its training run calibrated one
+    (``beta_half_source == "conformal"``), else nothing."""
     if summary.get("beta_half_source") != "conformal":
         return {}
     return {
