@@ -12,8 +12,15 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath, PureWindowsPath
-from typing import Literal
+from typing import Any, Literal
 
+from flatgp_torch.config_plant import (
+    EkfConfig,
+    LqrConfig,
+    ReferenceConfig,
+    SensorConfig,
+    SystemConfig,
+)
 from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
 from flatgp_torch.schema import (
@@ -31,6 +38,7 @@ __all__ = [
     "ControllerConfig",
     "EkfConfig",
     "EvaluationConfig",
+    "ExecutionConfig",
     "ExperimentConfig",
     "GpConfig",
     "KernelConfig",
@@ -58,6 +66,9 @@ _SEEDS = check(
     "a non-empty list of distinct integers in [0, 2^63)",
     lambda v: len(v) > 0 and min(v) >= 0 and max(v) < SEED_LIMIT and len(set(v)) == len(v),
 )
+_NON_NEGATIVE_ALL = check(
+    "a non-empty list of numbers >= 0", lambda v: len(v) > 0 and min(v) >= 0.0
+)
 _DISTINCT = check(
     "a non-empty list of distinct entries", lambda v: len(v) > 0 and len(set(v)) == len(v)
 )
@@ -69,70 +80,6 @@ _DISTINCT = check(
 
 
 @dataclass(frozen=True)
-class SystemConfig:
-    """The plant: ``systems.make_system(name, params, variant=...)`` for both parameter sets.
-
-    ``true_params`` parameterise the simulated plant, ``nominal_params`` the prior model used
-    by the nominal LQR, the GP's prior mean and the robust baseline; an empty mapping means the
-    system's own defaults for that variant.
-    """
-
-    name: str = "quadrotor_1d"
-    true_params: Mapping[str, float] = field(default_factory=dict)
-    nominal_params: Mapping[str, float] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class SensorConfig:
-    """Measurement model ``sensors.make_sensor(kind, ...)`` on the flat state ``s = [z, v]``.
-
-    ``noise_std`` is one standard deviation per measured channel; ``indices`` (kind
-    ``flat_state`` only) selects the measured entries of ``s`` (``null``: the whole flat state
-    ``z``, entries ``0 .. n-1``); ``dropout`` is the probability that a sample is lost (NaN).
-    The defaults are the paper's quadrotor sensor: position, velocity and acceleration with
-    standard deviations 0.005, 0.01, 0.05.
-    """
-
-    kind: str = "flat_state"
-    noise_std: tuple[float, ...] = field(default=(0.005, 0.01, 0.05), metadata=ALL_POSITIVE)
-    indices: tuple[int, ...] | None = None
-    dropout: float = field(default=0.0, metadata=check("in [0, 1)", lambda v: 0 <= v < 1))
-
-
-@dataclass(frozen=True)
-class EkfConfig:
-    r"""Flat-state EKF: white noise of intensity ``process_noise`` drives :math:`\dot v`.
-
-    ``smooth`` uses the RTS-smoothed training targets; ``nominal_input`` feeds the nominal
-    model's flat input to the prediction, so the filter tracks only the model error.
-    """
-
-    process_noise: float = field(default=100.0, metadata=POSITIVE)
-    smooth: bool = True
-    nominal_input: bool = False
-
-
-@dataclass(frozen=True)
-class LqrConfig:
-    r"""Weights of the integrator-chain LQR :math:`\dot e = A e + B v`; ``Q`` is its diagonal.
-
-    The same design gives the CLF :math:`V(e) = e^\top P e` (CARE solution) of every controller.
-    """
-
-    Q: tuple[float, ...] = field(default=(20.0, 15.0, 5.0), metadata=ALL_POSITIVE)
-    R: float = field(default=0.1, metadata=POSITIVE)
-
-
-@dataclass(frozen=True)
-class ReferenceConfig:
-    """A reference trajectory, ``references.make_reference({"kind", "amplitude", "omega"})``."""
-
-    kind: str = "t_sin"
-    amplitude: float = 1.0
-    omega: float = field(default=1.0, metadata=POSITIVE)
-
-
-@dataclass(frozen=True)
 class TrainingConfig:
     """Training-data collection: the nominal LQR tracks ``reference`` for ``duration`` s.
 
@@ -141,6 +88,16 @@ class TrainingConfig:
     after the first). The last :attr:`num_held_out` of them, a contiguous block at the end of
     the run, are held out to measure the GP's accuracy away from its data; ``num_points``
     evenly spaced samples of the run before that block train the GP.
+
+    ``targets`` lists the training sets fitted, one posterior each: ``ekf`` (the EKF/RTS
+    estimates of the flat state and flat input from the noisy sensors) and ``exact`` (the
+    simulator's true flat state and flat input, no sensor: the paper's idealised setting). The
+    first is the run's main posterior; evaluation feeds the ``true`` panel the ``exact``
+    posterior and the ``ekf`` panel the ``ekf`` one when the run has them.
+
+    ``seeds``, when set, trains one posterior per seed (each seed draws its own sensor noise
+    and GP initialisation) and replaces ``seed``; left out it is ``[seed]``. A run trains one
+    posterior per (training seed, target) pair.
     """
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -150,6 +107,15 @@ class TrainingConfig:
     num_points: int = field(default=250, metadata=at_least(2))
     held_out_fraction: float = field(default=0.2, metadata=check("in (0, 1)", lambda v: 0 < v < 1))
     seed: int = field(default=0, metadata=_SEED)
+    targets: tuple[Literal["ekf", "exact"], ...] = field(
+        default=("ekf", "exact"), metadata=_DISTINCT
+    )
+    seeds: tuple[int, ...] | None = field(default=None, metadata=_SEEDS)
+
+    @property
+    def training_seeds(self) -> tuple[int, ...]:
+        """The seeds of the posteriors to train: ``seeds``, else ``(seed,)``."""
+        return self.seeds if self.seeds is not None else (self.seed,)
 
     @property
     def num_samples(self) -> int:
@@ -230,7 +196,8 @@ class GpConfig:
     marginal likelihood is kept. The default fit is L-BFGS (``lr`` is its step length); the
     comparison with Adam is in ``docs/experiments.md``. Exact Cholesky is used up to
     ``max_cholesky_size`` points (default :data:`flatgp_torch.gp.defaults.MAX_CHOLESKY_SIZE`).
-    The fit runs on ``threads`` torch/BLAS threads.
+    The fit runs on ``threads`` torch/BLAS threads. ``calibrate_beta`` sets the SOCP's
+    :math:`\beta^{1/2}` from the held-out block (:mod:`flatgp_torch.report.calibration`).
 
     ``inducing_points: M`` trains a :class:`~flatgp_torch.SparseControlAffineGP` with ``M``
     learned inducing points instead (``null``: the exact GP), maximising the ELBO on minibatches
@@ -251,6 +218,7 @@ class GpConfig:
     threads: int = field(default=1, metadata=at_least(1))
     inducing_points: int | None = field(default=None, metadata=at_least(1))
     batch_size: int | None = field(default=None, metadata=at_least(1))
+    calibrate_beta: bool = False
 
     def __post_init__(self) -> None:
         if self.batch_size is not None and self.inducing_points is None:
@@ -291,9 +259,10 @@ class ControllerConfig:
             object.__setattr__(self, "label", self.name)
 
 
-def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
-    """The paper's comparison: the four baselines, the SOCP filter solved exactly and, for the
-    one evaluation seed ``timing_seed`` (a timing-only entry), by cvxpy/Clarabel.
+def default_controllers() -> tuple[ControllerConfig, ...]:
+    """The paper's comparison: the nominal LQR, the closed form, the constrained QP and the SOCP
+    filter each through both solver paths (the exact 1-D solver and cvxpy/Clarabel, as the paper
+    timed them, on every seed), the robust LQR of [5] and this project's exact-bound variant.
 
     The SOCP parameters are the defaults of :class:`~flatgp_torch.control.settings.FilterSettings`.
     """
@@ -303,15 +272,14 @@ def default_controllers(timing_seed: int) -> tuple[ControllerConfig, ...]:
     return (
         ControllerConfig("nominal_lqr"),
         ControllerConfig("closed_form"),
-        ControllerConfig("constrained_qp"),
-        ControllerConfig("robust_lqr"),
-        ControllerConfig("socp", params={**shared, "method": settings.method}),
+        ControllerConfig("constrained_qp", params={"method": settings.method}),
         ControllerConfig(
-            "socp",
-            label=f"socp_{clarabel}",
-            params={**shared, "method": clarabel},
-            seeds=(timing_seed,),
+            "constrained_qp", label=f"constrained_qp_{clarabel}", params={"method": clarabel}
         ),
+        ControllerConfig("robust_lqr"),
+        ControllerConfig("robust_lqr_exact"),
+        ControllerConfig("socp", params={**shared, "method": settings.method}),
+        ControllerConfig("socp", label=f"socp_{clarabel}", params={**shared, "method": clarabel}),
     )
 
 
@@ -337,6 +305,11 @@ class EvaluationConfig:
     pitch, read as degrees (:math:`\pm 0.2618` rad; 15 rad is no pitch command).
     ``state_feedback`` ``"ekf"`` closes the loop through sensors and the EKF, ``"true"`` feeds
     the true flat state (the paper's setting; noise-free, hence run for the first seed only).
+    ``sweeps`` maps dotted config keys to lists of values; the grid is repeated for every
+    point of their cartesian product (:mod:`flatgp_torch.pipelines.sweeps`).
+    ``initial_state_std`` (one std per flat-state coordinate; ``null``: off) starts each
+    rollout of noise seed ``s`` at the reference's flat state plus a Gaussian offset drawn
+    from ``s`` (:func:`flatgp_torch.pipelines.rollout_tasks.initial_states`).
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
@@ -350,6 +323,8 @@ class EvaluationConfig:
     state_feedback: tuple[Literal["ekf", "true"], ...] = field(
         default=("ekf", "true"), metadata=_DISTINCT
     )
+    sweeps: Mapping[str, tuple[Any, ...]] = field(default_factory=dict)
+    initial_state_std: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVE_ALL)
 
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)
@@ -381,12 +356,33 @@ class OutputConfig:
                 )
 
 
+_WORKERS = check(
+    "'auto' or a positive integer",
+    lambda v: v == "auto" or (isinstance(v, int) and not isinstance(v, bool) and v >= 1),
+)
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Where the independent tasks of a run (per-seed fits, rollout batches) execute.
+
+    ``workers``: ``"auto"`` (the usable cores) or a count of processes; ``backend``:
+    ``"local"`` processes or a ``"ray"`` cluster at ``ray_address`` (``null``: the
+    ``RAY_ADDRESS`` environment variable, else a local Ray runtime). Results do not depend on
+    either (:func:`flatgp_torch.execution.run_tasks`).
+    """
+
+    workers: Any = field(default=1, metadata=_WORKERS)
+    backend: Literal["local", "ray"] = "local"
+    ray_address: str | None = None
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """The whole experiment; see the module docstring for the sections.
 
-    ``controllers`` left out (``None``) is :func:`default_controllers` with the first evaluation
-    seed as its timing seed; after construction it is always a tuple.
+    ``controllers`` left out (``None``) is :func:`default_controllers`; after construction it is
+    always a tuple.
     """
 
     system: SystemConfig = field(default_factory=SystemConfig)
@@ -397,12 +393,12 @@ class ExperimentConfig:
     gp: GpConfig = field(default_factory=GpConfig)
     controllers: tuple[ControllerConfig, ...] | None = field(default=None, metadata=NON_EMPTY)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:
         if self.controllers is None:
-            timing_seed = self.evaluation.seeds[0]
-            object.__setattr__(self, "controllers", default_controllers(timing_seed))
+            object.__setattr__(self, "controllers", default_controllers())
         labels = [controller.label for controller in self.controllers]
         duplicates = sorted({label for label in labels if labels.count(label) > 1})
         if duplicates:

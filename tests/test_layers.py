@@ -28,6 +28,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("flatgp_torch.gp.posterior_file", "flatgp_torch.sensors"),
     ("flatgp_torch.gp", "flatgp_torch.estimation", "flatgp_torch.control"),
     ("flatgp_torch.simulation",),
+    ("flatgp_torch.config_plant",),
     ("flatgp_torch.config_schema",),
     ("flatgp_torch.config", "flatgp_torch.figures", "flatgp_torch.rundir", "flatgp_torch.data"),
     ("flatgp_torch.report",),
@@ -43,10 +44,12 @@ RUNTIME = (
     "flatgp_torch.gp.posterior",
     "flatgp_torch.gp.inverse_posterior",
     "flatgp_torch.gp.multi_output_file",
+    "flatgp_torch.gp.inverse_posterior_file",
+    "flatgp_torch.gp.prior_mean",
     "flatgp_torch.gp.multi_output_posterior",
 )
 # Modules outside flatgp_torch.gp that may import torch or the GP training modules.
-TRAINING_OUTSIDE_GP = ("flatgp_torch.pipelines.train",)
+TRAINING_OUTSIDE_GP = ("flatgp_torch.pipelines.train", "flatgp_torch.pipelines.gp_fits")
 # Entry points that may import the training side (they dispatch to the train pipeline).
 ENTRY_POINTS = ("flatgp_torch", "flatgp_torch.cli")
 TORCH_PACKAGES = ("torch", "gpytorch", "linear_operator")

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,18 +57,17 @@ from flatgp_torch.gp.np_kernels import (
     profile_of_squared_distance,
     squared_distances,
 )
-from flatgp_torch.gp.posterior_file import (
-    MeanSpec,
-    PosteriorFile,
+from flatgp_torch.gp.posterior_file import PosteriorFile, read_posterior_file
+from flatgp_torch.gp.prior_mean import (
+    PriorMean,
     check_prior_mean,
-    read_posterior_file,
+    resolve_prior_mean,
+    single_query_prior_mean,
 )
 
 __all__ = ["AffinePosterior", "PriorMean", "load_posterior", "posterior_from_contents"]
 
 FloatArray = NDArray[np.float64]
-#: ``fn(z (B, n)) -> (alpha_hat (B,), beta_hat (B, m))``: a prior mean affine in ``u``.
-PriorMean = Callable[[FloatArray], tuple[FloatArray, FloatArray]]
 
 #: Up to this many training points the factor fits in cache and a dense matmul beats TRMM.
 _DENSE_PRODUCT_MAX_N = 512
@@ -173,7 +172,7 @@ class AffinePosterior:
         self._prior_variances = np.diag(self._prior_covariance).tolist()
         self._prior_mean = prior_mean
         self._prior_mean_of_floats = (
-            None if prior_mean is None else _single_query_prior_mean(prior_mean, num_inputs)
+            None if prior_mean is None else single_query_prior_mean(prior_mean, num_inputs)
         )
 
     @property
@@ -380,7 +379,7 @@ def posterior_from_contents(
 ) -> AffinePosterior:
     """The :class:`AffinePosterior` of a file's ``contents`` (``path`` names it in errors)."""
     try:
-        resolved = _resolve_prior_mean(contents.mean, prior_mean, contents.num_inputs)
+        resolved = resolve_prior_mean(contents.mean, prior_mean, contents.num_inputs)
         check_prior_mean(
             resolved,
             contents.mean.constant,
@@ -403,59 +402,3 @@ def posterior_from_contents(
         )
     except (KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{Path(path)}: {error}") from None
-
-
-def _resolve_prior_mean(
-    mean: MeanSpec, prior_mean: PriorMean | None, num_inputs: int
-) -> PriorMean | None:
-    """The user's ``prior_mean``, else the system an affine ``mean`` names; None for the others."""
-    if mean.kind != "affine":
-        if prior_mean is not None:
-            raise ValueError(f"prior_mean was given but the exported prior mean is {mean.kind}")
-        return None
-    if prior_mean is not None:
-        return prior_mean
-    if mean.system is None:
-        raise ValueError(
-            "the exported AffineMean has no system spec: pass load_posterior(path, prior_mean=fn) "
-            "with fn(z (B, n)) -> (alpha (B,), beta (B, m))"
-        )
-    return _system_prior_mean(mean.system, num_inputs)
-
-
-def _system_prior_mean(spec: Mapping[str, Any], num_inputs: int) -> PriorMean:
-    r""":math:`(\hat\alpha, \hat\beta)` of ``make_system(spec["system"], spec["params"])``."""
-    from flatgp_torch.systems import make_system
-
-    return _SystemPriorMean(make_system(spec["system"], spec["params"]), num_inputs)
-
-
-class _SystemPriorMean:
-    r"""A system's :math:`(\hat\alpha(z), \hat\beta(z))` as a :data:`PriorMean`, with the system's
-    float path (:meth:`~flatgp_torch.systems.FlatSystem.alpha_beta_of_floats`) for one query."""
-
-    def __init__(self, system: Any, num_inputs: int) -> None:
-        self.system = system
-        self.num_inputs = num_inputs
-
-    def __call__(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
-        alpha_hat = np.asarray(self.system.alpha(z))
-        return alpha_hat, np.asarray(self.system.beta(z)).reshape(z.shape[0], self.num_inputs)
-
-    def of_floats(self, z: list[float]) -> tuple[float, list[float]]:
-        alpha_hat, beta_hat = self.system.alpha_beta_of_floats(z)
-        return alpha_hat, [beta_hat]
-
-
-def _single_query_prior_mean(
-    prior_mean: PriorMean, num_inputs: int
-) -> Callable[[list[float]], tuple[float, list[float]]]:
-    """``fn(z floats) -> (alpha_hat, [beta_hat_1..m])`` for one query of ``prior_mean``."""
-    if isinstance(prior_mean, _SystemPriorMean):
-        return prior_mean.of_floats
-
-    def of_floats(z: list[float]) -> tuple[float, list[float]]:
-        alpha_hat, beta_hat = prior_mean(np.array([z]))
-        return float(np.asarray(alpha_hat).reshape(1)[0]), np.reshape(beta_hat, num_inputs).tolist()
-
-    return of_floats

@@ -32,6 +32,9 @@ GP (:mod:`~flatgp_torch.gp.sparse_arrays`) stores the same tensors with the ``M`
 strategy's jitter :math:`\epsilon` recorded as the Cholesky jitter, ``prior_mean_train``
 :math:`m(Z)` and the lower-triangular factor :math:`R` of the whitened variational covariance
 :math:`S = R R^\top`.
+
+A second kind, the inverse GP of [5], is written and read by
+:mod:`~flatgp_torch.gp.inverse_posterior_file` through the same checksummed payload functions.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -62,12 +65,12 @@ __all__ = [
     "PosteriorFile",
     "PosteriorFileError",
     "PosteriorHeader",
-    "check_prior_mean",
     "checksum",
     "decode_posterior",
     "encode_posterior",
     "read_payload",
     "read_posterior_file",
+    "write_checked",
     "write_payload",
     "write_posterior_file",
 ]
@@ -287,6 +290,16 @@ def encode_posterior(contents: PosteriorFile) -> tuple[dict[str, Any], dict[str,
     return to_data(header), tensors
 
 
+def write_checked(
+    path: str | os.PathLike[str], header: Any, tensors: Mapping[str, FloatArray]
+) -> Path:
+    """Write ``tensors`` with the checksummed JSON ``header`` atomically; return the path."""
+    data = to_data(header)
+    data["sha256"] = checksum(data, tensors)
+    write_payload(path, data, tensors)
+    return Path(path)
+
+
 def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, dict[str, Any]]:
     """Read and validate a file written by :func:`write_posterior_file` (numpy only).
 
@@ -307,12 +320,15 @@ def read_posterior_file(path: str | os.PathLike[str]) -> tuple[PosteriorFile, di
         raise PosteriorFileError(f"{file}: {error}") from None
 
 
-def read_payload(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, FloatArray]]:
-    """The JSON header (schema name and version checked) and the tensors of a posterior file,
-    after its SHA-256 checksum is verified; raises :class:`PosteriorFileError` naming the file."""
+def read_payload(
+    path: str | os.PathLike[str], schema: str = SCHEMA_NAME
+) -> tuple[dict[str, Any], dict[str, FloatArray]]:
+    """The JSON header (schema name ``schema`` and version checked) and the tensors of a
+    posterior file, after its SHA-256 checksum is verified; raises :class:`PosteriorFileError`
+    naming the file."""
     file = Path(path)
     data = file.read_bytes()
-    raw = _read_header(data, file)
+    raw = _read_header(data, file, schema)
     try:
         tensors = safetensors.numpy.load(data)
     except SafetensorError as error:
@@ -329,9 +345,9 @@ def decode_posterior(raw: Mapping[str, Any], tensors: Mapping[str, FloatArray]) 
     return _contents(build(PosteriorHeader, raw, "header"), tensors)
 
 
-def _read_header(data: bytes, file: Path) -> dict[str, Any]:
-    """The flatgp_torch JSON header of safetensors ``data``, with its schema name and version
-    checked (the rest is checked by :class:`PosteriorHeader`)."""
+def _read_header(data: bytes, file: Path, schema: str) -> dict[str, Any]:
+    """The flatgp_torch JSON header of safetensors ``data``, with its schema name (``schema``)
+    and version checked (the rest is checked by the schema's header dataclass)."""
     size = int.from_bytes(data[:8], "little") if len(data) >= 8 else -1
     if size < 0 or 8 + size > len(data):
         raise PosteriorFileError(
@@ -343,9 +359,9 @@ def _read_header(data: bytes, file: Path) -> dict[str, Any]:
         raise PosteriorFileError(
             f"{file}: not a flatgp_torch posterior file (no {_HEADER_KEY!r} header)"
         ) from None
-    if not isinstance(header, dict) or header.get("schema") != SCHEMA_NAME:
+    if not isinstance(header, dict) or header.get("schema") != schema:
         raise PosteriorFileError(
-            f"{file}: not a flatgp_torch posterior file (schema is not {SCHEMA_NAME!r})"
+            f"{file}: not a flatgp_torch posterior file (schema is not {schema!r})"
         )
     if header.get("schema_version") != SCHEMA_VERSION:
         raise PosteriorFileError(
@@ -408,30 +424,3 @@ def _contents(header: PosteriorHeader, tensors: Mapping[str, FloatArray]) -> Pos
 def _scalar(tensors: Mapping[str, FloatArray], name: str) -> float:
     """The one value of tensor ``name``."""
     return float(tensors[name].reshape(()))
-
-
-def check_prior_mean(
-    prior_mean: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None,
-    mean_constant: float,
-    train_inputs: FloatArray,
-    exported: FloatArray,
-    num_inputs: int,
-) -> None:
-    """Refuse a prior mean ``fn(z (B, n)) -> (alpha (B,), beta (B, m))`` (plus ``mean_constant``)
-    that does not reproduce the file's ``prior_mean_train`` (``exported``) at its training inputs."""
-    rebuilt = np.full(train_inputs.shape[0], mean_constant)
-    if prior_mean is not None:
-        z, u = train_inputs[:, :-num_inputs], train_inputs[:, -num_inputs:]
-        alpha_hat, beta_hat = (np.asarray(part, dtype=np.float64) for part in prior_mean(z))
-        if alpha_hat.shape != rebuilt.shape or beta_hat.shape != u.shape:
-            raise ValueError(
-                f"prior_mean(z (B, n)) must return alpha (B,) and beta (B, {num_inputs}), "
-                f"got {alpha_hat.shape} and {beta_hat.shape} for B={rebuilt.shape[0]}"
-            )
-        rebuilt += alpha_hat + np.einsum("ij,ij->i", beta_hat, u)
-    deviation = float(np.max(np.abs(rebuilt - exported), initial=0.0))
-    if not deviation <= 1e-8 * max(1.0, float(np.max(np.abs(exported), initial=0.0))):
-        raise ValueError(
-            f"the prior mean does not reproduce the exported one at the training inputs "
-            f"(max deviation {deviation:.3g})"
-        )

@@ -5,11 +5,16 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    (:func:`flatgp_torch.pipelines.collect.collect_training_data`).
 2. The last ``training.num_held_out`` samples, a contiguous block at the end of the run, are
    held out; ``training.num_points`` evenly spaced samples of the run before them train the GP.
-3. :func:`flatgp_torch.fit_gp` maximises the exact marginal likelihood of a
-   :class:`~flatgp_torch.ControlAffineGP` (restarts in one batch), optionally with the
-   nominal model as prior mean, and :func:`~flatgp_torch.export_posterior` writes it; with
-   ``gp.inducing_points`` it maximises the ELBO of a :class:`~flatgp_torch.SparseControlAffineGP`
-   on minibatches of ``gp.batch_size`` rows instead (the summary's ``fit`` then holds the ELBO).
+3. For each entry of ``training.targets`` (``ekf``: the estimates; ``exact``: the simulator's
+   true flat state and flat input at the same samples,
+   :func:`~flatgp_torch.pipelines.collect.with_targets`) :func:`flatgp_torch.fit_gp` maximises
+   the exact marginal likelihood of a :class:`~flatgp_torch.ControlAffineGP` (restarts in one
+   batch), optionally with the nominal model as prior mean, and
+   :func:`~flatgp_torch.export_posterior` writes it; when a config lists the robust LQR of [5],
+   its inverse GP (:class:`~flatgp_torch.gp.inverse_model.InverseGP`, inputs :math:`(z, v)`,
+   targets :math:`\hat\psi(z, u) - v`) is fitted on the same data with the same optimiser and
+   written as the second posterior-file kind. File names:
+   :mod:`~flatgp_torch.pipelines.run_posteriors`.
 4. The exported (numpy) posterior is compared with the true flat input
    :math:`v = \psi(z, u)` of the plant on two sets of samples :math:`(z_i, u_i, v_i)`: the
    held-out block (``held_out``: the training reference, beyond the training data in time)
@@ -19,9 +24,20 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
    the nominal model, for scale) and the coverage
 
    .. math:: \frac{1}{M} \sum_{i=1}^M \mathbb 1\big[|\mu(z_i, u_i) - v_i| \le
-       \beta^{1/2} \sigma(z_i, u_i)\big], \qquad \beta^{1/2} = \text{the SOCP's beta\_half}.
+       \beta^{1/2} \sigma(z_i, u_i)\big], \qquad \beta^{1/2} = \text{the SOCP's beta\_half}
 
-The run directory receives ``dataset.npz``, ``posterior.safetensors``, ``summary.json`` (with
+   (or, with ``gp.calibrate_beta``, the posterior's split-conformal value on the held-out block
+   of its own targets: :func:`~flatgp_torch.pipelines.posterior_check.checked_beta_half`).
+
+Steps 1-4 run once per entry of ``training.seeds`` (each seed draws its own sensor noise and
+GP initialisation), the seeds as parallel tasks of :func:`flatgp_torch.execution.run_tasks`:
+a run holds one posterior per (training seed, target) pair, the first seed's at the top of the
+run directory and seed ``s``'s in ``seed-<s>/`` (layout: :mod:`~flatgp_torch.pipelines.seed_runs`).
+
+Every posterior gets both checks (the main one at the top level of the summary, the others
+under ``by_targets``), every inverse GP the :mod:`~flatgp_torch.pipelines.inverse_check` on the
+same samples (``inverse_gp``). The run directory receives ``dataset.npz``, the posterior files,
+``summary.json`` (with
 the :mod:`~flatgp_torch.pipelines.run_warnings` of both checks under ``warnings``, also printed
 to stderr) and ``figures/`` (training data; GP mean with its :math:`\beta^{1/2}\sigma` band on
 both sets).
@@ -30,27 +46,48 @@ both sets).
 from __future__ import annotations
 
 import dataclasses
-import functools
+import json
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import ExperimentConfig, GpConfig, KernelConfig
-from flatgp_torch.control.controllers import make_controller
-from flatgp_torch.control.settings import FilterSettings
+from flatgp_torch.config import ExperimentConfig, from_dict
 from flatgp_torch.data import TrainingData, evenly_spaced_indices
+from flatgp_torch.execution import run_tasks
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
+from flatgp_torch.gp.inverse_posterior_file import write_inverse_posterior_file
 from flatgp_torch.gp.posterior import load_posterior
-from flatgp_torch.pipelines.collect import collect_training_data
-from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.pipelines.provenance import experiment_block
+from flatgp_torch.pipelines.collect import collect_training_data, with_targets
+from flatgp_torch.pipelines.components import Components, build_components
+from flatgp_torch.pipelines.gp_fits import fit_forward, fit_inverse, fit_summary, hyperparameters
+from flatgp_torch.pipelines.inverse_check import inverse_check, robust_settings
+from flatgp_torch.pipelines.posterior_check import (
+    PosteriorCheck,
+    checked_beta_half,
+    evaluation_reference_rollout,
+    evaluation_reference_spec,
+)
+from flatgp_torch.pipelines.rollout_tasks import config_json
+from flatgp_torch.pipelines.run_posteriors import (
+    load_inverse_posterior,
+    posterior_manifest,
+    posterior_metadata,
+    uses_inverse_gp,
+)
 from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
+from flatgp_torch.pipelines.seed_runs import (
+    SEED_RUNS_KEY,
+    SeedRun,
+    config_for_seed,
+    posterior_entry,
+    seed_directory,
+)
 from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
-from flatgp_torch.simulation import Rollout, simulate
 
 __all__ = [
     "PosteriorCheck",
@@ -60,6 +97,7 @@ __all__ = [
     "prepare_training",
     "run_training",
     "split_indices",
+    "train_one_posterior",
 ]
 
 
@@ -72,7 +110,9 @@ class TrainingSetup:
 
 def prepare_training(config: ExperimentConfig) -> TrainingSetup:
     """Build and cross-check everything the run needs (raises ConfigError, writes nothing)."""
-    return TrainingSetup(build_components(config))
+    components = build_components(config)
+    robust_settings(config)  # the inverse GP's check uses the robust LQR's settings
+    return TrainingSetup(components)
 
 
 def split_indices(
@@ -91,174 +131,63 @@ def split_indices(
     return evenly_spaced_indices(before, num_train), np.arange(before, available)
 
 
-@dataclass(frozen=True)
-class PosteriorCheck:
-    r"""The posterior against the true flat input :math:`v_i = \psi(z_i, u_i)` of the plant.
-
-    ``mean`` and ``sigma`` are the posterior's :math:`\mu(z_i, u_i)` and
-    :math:`\sigma(z_i, u_i)`, ``nominal`` the nominal model's :math:`\hat\psi(z_i, u_i)`.
-    """
-
-    t: np.ndarray
-    v_true: np.ndarray
-    mean: np.ndarray
-    sigma: np.ndarray
-    nominal: np.ndarray
-    beta_half: float
-
-    @classmethod
-    def of(
-        cls,
-        posterior: Any,
-        nominal: Any,
-        t: np.ndarray,
-        z: np.ndarray,
-        u: np.ndarray,
-        v_true: np.ndarray,
-        beta_half: float,
-    ) -> PosteriorCheck:
-        """Predict at the true flat states ``z`` (T, n) under the applied inputs ``u`` (T,)."""
-        mean, var = posterior.predict(z, u)
-        return cls(
-            t=np.asarray(t, dtype=np.float64),
-            v_true=np.asarray(v_true, dtype=np.float64),
-            mean=mean,
-            sigma=np.sqrt(np.maximum(var, 0.0)),
-            nominal=np.asarray(nominal.flat_input(z, u), dtype=np.float64),
-            beta_half=beta_half,
-        )
-
-    def summary(self) -> dict[str, Any]:
-        r"""Sample count and time span, RMSE of :math:`\mu` and of the nominal model, coverage."""
-        error = self.mean - self.v_true
-        return {
-            "num_points": int(self.t.size),
-            "t_start_s": float(self.t[0]),
-            "t_end_s": float(self.t[-1]),
-            "rmse": float(np.sqrt(np.mean(error**2))),
-            "nominal_rmse": float(np.sqrt(np.mean((self.nominal - self.v_true) ** 2))),
-            "coverage": float(np.mean(np.abs(error) <= self.beta_half * self.sigma)),
-        }
-
-
-def evaluation_reference_spec(config: ExperimentConfig) -> dict[str, Any]:
-    r"""The first evaluation reference: first scenario at its first :math:`\omega`."""
-    scenario = config.evaluation.scenarios[0]
-    return {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": scenario.omegas[0]}
-
-
-def evaluation_reference_rollout(components: Components) -> Rollout:
-    """The nominal LQR (unconstrained, true-state feedback) on the first evaluation reference."""
-    evaluation = components.config.evaluation
-    key = "evaluation.scenarios.0"
-    return simulate(
-        components.plant,
-        make_controller(
-            "nominal_lqr", clf=components.clf, nominal=components.nominal, posterior=None
-        ),
-        reference_from_config(evaluation_reference_spec(components.config), key),
-        duration=evaluation.duration,
-        control_dt=evaluation.control_dt,
-        sim_dt=evaluation.sim_dt,
-    )
-
-
 def _subset(data: TrainingData, index: np.ndarray) -> TrainingData:
     arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
     return dataclasses.replace(data, **arrays)
 
 
-def _block_kernel(spec: KernelConfig, n: int) -> Any:
-    """``ScaleKernel(RBF | Matern(nu))`` of a kernel section; hyperparameters are set from the data
-    by :meth:`~flatgp_torch.ControlAffineGP.initialise_from_data`."""
-    import gpytorch
-    from gpytorch.constraints import GreaterThan
-
-    options: dict[str, Any] = {"ard_num_dims": n if spec.ard else None}
-    if spec.min_lengthscale is not None:
-        options["lengthscale_constraint"] = GreaterThan(spec.min_lengthscale)
-    if spec.kind == "rbf":
-        base = gpytorch.kernels.RBFKernel(**options)
-    else:
-        base = gpytorch.kernels.MaternKernel(nu=spec.nu, **options)
-    return gpytorch.kernels.ScaleKernel(base)
-
-
-def _beta_half(config: ExperimentConfig) -> float:
-    """The SOCP's beta^(1/2): the first ``socp`` entry's, else the filter default (the paper's)."""
-    for entry in config.controllers:
-        if entry.name == "socp" and "beta_half" in entry.params:
-            return float(entry.params["beta_half"])
-    return FilterSettings().beta_half
-
-
-def _fit(components: Components, data: TrainingData) -> tuple[Any, Any]:
-    import torch
-
-    from flatgp_torch.gp.fit import fit_gp
-    from flatgp_torch.gp.means import AffineMean
-
-    config = components.config.gp
-    dtype = getattr(torch, config.dtype)
-    n = components.flat_order
-    train_x = torch.as_tensor(data.train_x, dtype=dtype)
-    train_y = torch.as_tensor(data.train_y, dtype=dtype)
-    model = _model_class(config)(
-        train_x,
-        train_y,
-        alpha_kernel=_block_kernel(config.alpha_kernel, n),
-        beta_kernel=_block_kernel(config.beta_kernel, n),
-        mean_module=AffineMean.from_system(components.nominal) if config.nominal_mean else None,
-    )
-    model.initialise_from_data()
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        with threadpool_limits(limits=config.threads):
-            return fit_gp(
-                model,
-                iterations=config.iterations,
-                lr=config.lr,
-                restarts=config.restarts,
-                seed=components.config.training.seed,
-                optimizer=config.optimizer,
-                max_cholesky_size=config.max_cholesky_size,
-                progress=sys.stderr.isatty(),
-                batch_size=config.batch_size,
-            )
-    finally:
-        torch.set_num_threads(previous_threads)
-
-
-def _model_class(config: GpConfig) -> Callable[..., Any]:
-    """``ControlAffineGP`` (``gp.inducing_points: null``) or a ``SparseControlAffineGP`` with
-    ``gp.inducing_points`` inducing points, as a constructor of ``(train_x, train_y, **blocks)``."""
-    if config.inducing_points is None:
-        from flatgp_torch.gp.model import ControlAffineGP
-
-        return ControlAffineGP
-    from flatgp_torch.gp.sparse_model import SparseControlAffineGP
-
-    return functools.partial(SparseControlAffineGP, num_inducing=config.inducing_points)
-
-
-def _hyperparameters(model: Any) -> dict[str, Any]:
-    """The learned hyperparameters, constrained (actual) values, by parameter name (without a
-    sparse GP's inducing points and variational distribution: they are in the posterior file)."""
-    values = {}
-    for name, raw, constraint in model.named_parameters_and_constraints():
-        if name.startswith("variational_strategy."):
-            continue
-        value = constraint.transform(raw) if constraint is not None else raw
-        values[name.replace("raw_", "")] = value.detach().cpu().double().numpy().tolist()
-    return values
-
-
 def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
-    """Execute the pipeline in ``run``; return (and write) the summary."""
+    """Train one posterior per ``training.seeds`` entry (layout: :mod:`.seed_runs`), the seeds
+    as parallel tasks of :func:`flatgp_torch.execution.run_tasks` (``execution`` section).
+
+    Returns (and writes) the first seed's summary, extended by the list of every seed's
+    posterior under :data:`~flatgp_torch.pipelines.seed_runs.SEED_RUNS_KEY`.
+    """
+    config = setup.components.config
+    seeds = config.training.training_seeds
+    if len(seeds) == 1:
+        return train_one_posterior(setup, run)
+    execution = config.execution
+    task = partial(_train_seed, config_json(config), str(run.path), run.manifest.get("config_hash"))
+    with run.stage("fit seeds"):
+        results = run_tasks(
+            task,
+            list(enumerate(seeds)),
+            workers=execution.workers,
+            backend=execution.backend,
+            ray_address=execution.ray_address,
+            label="training seeds",
+        )
+    for position, (seed, (_, timings)) in enumerate(zip(seeds, results, strict=True)):
+        SeedRun(run.path, seed_directory(position, seed), seed, None).record_timings(run, timings)
+    first = {
+        **results[0][0],
+        SEED_RUNS_KEY: {
+            str(seed): posterior_entry(position, seed) for position, seed in enumerate(seeds)
+        },
+    }
+    run.write_json(SUMMARY_FILE, first)
+    return first
+
+
+def _train_seed(
+    config_text: str, run_path: str, config_hash: str | None, task: tuple[int, int]
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """Task of :func:`run_training`: train seed ``task = (position, seed)`` into its directory;
+    return its summary and stage times."""
+    position, seed = task
+    config = config_for_seed(from_dict(json.loads(config_text)), seed)
+    seed_run = SeedRun(Path(run_path), seed_directory(position, seed), seed, config_hash)
+    return train_one_posterior(prepare_training(config), seed_run), seed_run.timings
+
+
+def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> dict[str, Any]:
+    """Train the posterior of ``training.seed`` into ``run``; return (and write) its summary."""
     components = setup.components
     config = components.config
     training = config.training
+    targets = training.targets
+    inverse_needed = uses_inverse_gp(config)
     with run.stage("collect"):
         full = collect_training_data(
             components, metadata={"config_hash": run.manifest.get("config_hash")}
@@ -269,91 +198,90 @@ def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
         data = _subset(full, train_index)
         held_out = _subset(full, held_out_index)
         data.save(run.file(DATASET_FILE))
+    fitted: dict[str, tuple[Any, Any, Any]] = {}
     with run.stage("fit"):
-        model, record = _fit(components, data)
+        for name in targets:
+            chosen = with_targets(data, name)
+            model, record = fit_forward(components, chosen)
+            inverse = fit_inverse(components, chosen) if inverse_needed else None
+            fitted[name] = (model, record, inverse)
+    manifest = posterior_manifest(targets, inverse_needed)
     with run.stage("export"):
         from flatgp_torch.gp.export import export_posterior
+        from flatgp_torch.gp.inverse_model import inverse_posterior_arrays
 
-        posterior_path = export_posterior(
-            model,
-            run.file(POSTERIOR_FILE),
-            max_cholesky_size=config.gp.max_cholesky_size,
-            metadata=experiment_block(
-                config.system.name,
-                components.plant,
-                components.nominal,
-                run.manifest.get("config_hash"),
-            ),
-        )
+        for name, (model, _, inverse) in fitted.items():
+            metadata = posterior_metadata(components, run.manifest.get("config_hash"), name)
+            export_posterior(
+                model,
+                run.file(manifest[name]["forward"]),
+                max_cholesky_size=config.gp.max_cholesky_size,
+                metadata=metadata,
+            )
+            if inverse is not None:
+                write_inverse_posterior_file(
+                    run.file(manifest[name]["inverse"]), inverse_posterior_arrays(inverse), metadata
+                )
     with run.stage("validate"), threadpool_limits(limits=1):
-        posterior = load_posterior(posterior_path)
-        beta_half = _beta_half(config)
         rollout = evaluation_reference_rollout(components)
-        checks = {
-            "held_out": PosteriorCheck.of(
-                posterior,
-                components.nominal,
-                held_out.t,
-                held_out.z_true,
-                held_out.u,
-                held_out.v_true,
-                beta_half,
-            ),
-            "evaluation_reference": PosteriorCheck.of(
-                posterior,
-                components.nominal,
-                rollout.t,
-                rollout.z_true,
-                rollout.u,
-                rollout.v_true,
-                beta_half,
-            ),
+        samples = {
+            "held_out": (held_out.t, held_out.z_true, held_out.u, held_out.v_true),
+            "evaluation_reference": (rollout.t, rollout.z_true, rollout.u, rollout.v_true),
         }
+        by_targets: dict[str, dict[str, Any]] = {}
+        all_checks: dict[str, dict[str, PosteriorCheck]] = {}
+        for name in targets:
+            posterior = load_posterior(run.file(manifest[name]["forward"]))
+            beta_half = checked_beta_half(config, posterior, with_targets(held_out, name))
+            checks = {
+                key: PosteriorCheck.of(posterior, components.nominal, *arrays, beta_half)
+                for key, arrays in samples.items()
+            }
+            all_checks[name] = checks
+            model, record, _ = fitted[name]
+            by_targets[name] = {
+                "files": manifest[name],
+                "beta_half": beta_half,
+                **{key: check.summary() for key, check in checks.items()},
+                "fit": fit_summary(record, config.gp.inducing_points is not None),
+                "hyperparameters": hyperparameters(model),
+            }
+            if inverse_needed:
+                inverse, _ = load_inverse_posterior(run.file(manifest[name]["inverse"]))
+                by_targets[name]["inverse_gp"] = {
+                    key: inverse_check(inverse, components, z, v, config)
+                    for key, (_, z, _, v) in samples.items()
+                }
+        main = by_targets[targets[0]]
         summary = {
+            "seed": training.seed,
             "num_train": data.num_points,
             "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
             "estimation_rmse": full.rmse,
-            "beta_half": beta_half,
-            "held_out": checks["held_out"].summary(),
+            "beta_half": main["beta_half"],
+            "beta_half_source": "conformal" if config.gp.calibrate_beta else "config",
+            "targets": targets[0],
+            "held_out": main["held_out"],
             "evaluation_reference": {
                 "reference": evaluation_reference_spec(config),
-                **checks["evaluation_reference"].summary(),
+                **main["evaluation_reference"],
             },
-            "fit": _fit_summary(record, config.gp.inducing_points is not None),
-            "hyperparameters": _hyperparameters(model),
+            "fit": main["fit"],
+            "hyperparameters": main["hyperparameters"],
+            "posteriors": manifest,
+            "by_targets": {name: by_targets[name] for name in targets[1:]},
         }
+        if inverse_needed:
+            summary["inverse_gp"] = main["inverse_gp"]
         summary["warnings"] = posterior_check_warnings(
-            {name: summary[name] for name in checks}, beta_half
+            {name: summary[name] for name in samples}, summary["beta_half"]
         )
     with run.stage("figures"):
-        _figures(run, full, checks)
+        _figures(run, full, all_checks[targets[0]])
     summary["wall_times_s"] = {key: round(value, 3) for key, value in run.timings.items()}
     run.write_json(SUMMARY_FILE, summary)
     _print_summary(run, summary)
     return summary
-
-
-#: Steps of a sparse fit's minibatch ELBO trace kept in the summary.
-_TRACE_POINTS = 50
-
-
-def _fit_summary(record: Any, sparse: bool) -> dict[str, Any]:
-    """Final marginal log-likelihood per data point of every restart (a sparse GP: its ELBO per
-    data point, and the best restart's minibatch ELBO trace, at most ``_TRACE_POINTS`` steps evenly
-    spaced), and fit bookkeeping."""
-    fit = {
-        f"final_{'elbo' if sparse else 'mll'}_per_point": (-np.asarray(record.final_loss)).tolist(),
-        "best_restart": int(record.best),
-        "batch_sizes": list(record.batch_sizes),
-        "optimizer": record.optimizer,
-        "jitter": float(record.jitter),
-        "wall_time_s": round(float(record.wall_time_s), 3),
-    }
-    if sparse:
-        trace = -np.asarray(record.loss_history)[record.best]
-        steps = np.linspace(0, len(trace) - 1, min(_TRACE_POINTS, len(trace))).round().astype(int)
-        fit["elbo_per_point_trace"] = {"step": steps.tolist(), "elbo": trace[steps].tolist()}
-    return fit
 
 
 _CHECK_TITLES = {

@@ -138,7 +138,8 @@ def test_report_tables_hold_means_and_half_widths(written_report: tuple[Path, st
 def test_report_single_seed_section_says_no_interval(written_report: tuple[Path, str]) -> None:
     _, markdown = written_report
     ekf = section(markdown, "ekf")
-    assert "(n = 1 seed per cell). A cell from a single seed (n = 1) has no interval" in ekf
+    assert "(n = 1 seed per cell)" in ekf
+    assert "A cell from a single seed (n = 1) has no interval" in ekf
     assert f"| A = 0.2, omega = 0.9 | {seed_error(False, 'nominal_lqr', 0.9, 0):.4g} |" in ekf
 
 
@@ -149,7 +150,8 @@ def test_report_renders_context_and_coverage(written_report: tuple[Path, str]) -
     assert "| clarabel | 0.0012 |" in markdown
     assert "`heldout.coverage`: 93.8% of the `heldout` points" in markdown
     assert f"{100 * math.erf(2 / math.sqrt(2)):.1f}% for beta^(1/2) = 2" in markdown
-    assert "robust LQR time / SOCP time**: 160x" in section(markdown, "true")
+    assert "robust LQR time / socp_clarabel time**: 8x" in section(markdown, "true")
+    assert "## The paper's claims: verdicts" in markdown
 
 
 def test_figures_exist_and_are_png(written_report: tuple[Path, str]) -> None:
@@ -181,7 +183,7 @@ def test_report_with_minimal_context(tmp_path: Path) -> None:
     markdown = path.read_text()
     assert "## True flat state" in markdown and "## Sensors" not in markdown
     assert "Learned model" not in markdown
-    assert "not measured (needs rows of robust_lqr and socp)" in markdown
+    assert "not measured (needs rows of robust_lqr and socp_clarabel)" in markdown
     assert "SOCP vs robust LQR, no input bounds**: not measured (needs nonzero errors" in markdown
 
 
@@ -228,7 +230,11 @@ def test_bounds_never_active_are_stated_next_to_panel_b(tmp_path: Path) -> None:
     assert "Bounds never active" not in panel(markdown, "a")
     # The note sits with its table: after the interval note, before the panel's figure.
     note = bounded.index("Bounds never active")
-    assert bounded.index("Cells: mean over seeds") < note < bounded.index("![Figure 2 (b)]")
+    assert (
+        bounded.index("How to read this: each cell is the mean over noise seeds")
+        < note
+        < bounded.index("![Figure 2 (b)]")
+    )
 
 
 def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> None:

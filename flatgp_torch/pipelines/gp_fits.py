@@ -1,0 +1,153 @@
+r"""The GP fits of the training pipeline (torch side): the forward control-affine GP, exact or
+sparse (``gp.inducing_points``), and the inverse GP of the robust LQR of [5], with the config's
+optimiser, restarts and thread count, and the records the training summary keeps of each fit.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from flatgp_torch.config import GpConfig, KernelConfig
+from flatgp_torch.data import TrainingData
+from flatgp_torch.pipelines.components import Components
+
+__all__ = [
+    "block_kernel",
+    "fit_forward",
+    "fit_inverse",
+    "fit_summary",
+    "fit_with_config",
+    "hyperparameters",
+]
+
+
+def block_kernel(spec: KernelConfig, n: int) -> Any:
+    """``ScaleKernel(RBF | Matern(nu))`` of a kernel section; hyperparameters are set from the data
+    by :meth:`~flatgp_torch.ControlAffineGP.initialise_from_data`."""
+    import gpytorch
+    from gpytorch.constraints import GreaterThan
+
+    options: dict[str, Any] = {"ard_num_dims": n if spec.ard else None}
+    if spec.min_lengthscale is not None:
+        options["lengthscale_constraint"] = GreaterThan(spec.min_lengthscale)
+    if spec.kind == "rbf":
+        base = gpytorch.kernels.RBFKernel(**options)
+    else:
+        base = gpytorch.kernels.MaternKernel(nu=spec.nu, **options)
+    return gpytorch.kernels.ScaleKernel(base)
+
+
+def fit_forward(components: Components, data: TrainingData) -> tuple[Any, Any]:
+    """The forward GP of ``data`` (exact, or sparse with ``gp.inducing_points``), fitted."""
+    import torch
+
+    from flatgp_torch.gp.means import AffineMean
+
+    config = components.config.gp
+    dtype = getattr(torch, config.dtype)
+    n = components.flat_order
+    train_x = torch.as_tensor(data.train_x, dtype=dtype)
+    train_y = torch.as_tensor(data.train_y, dtype=dtype)
+    model = _model_class(config)(
+        train_x,
+        train_y,
+        alpha_kernel=block_kernel(config.alpha_kernel, n),
+        beta_kernel=block_kernel(config.beta_kernel, n),
+        mean_module=AffineMean.from_system(components.nominal) if config.nominal_mean else None,
+    )
+    model.initialise_from_data()
+    return fit_with_config(components, model, batch_size=config.batch_size)
+
+
+def _model_class(config: GpConfig) -> Callable[..., Any]:
+    """``ControlAffineGP`` (``gp.inducing_points: null``) or a ``SparseControlAffineGP`` with
+    ``gp.inducing_points`` inducing points, as a constructor of ``(train_x, train_y, **blocks)``."""
+    if config.inducing_points is None:
+        from flatgp_torch.gp.model import ControlAffineGP
+
+        return ControlAffineGP
+    from flatgp_torch.gp.sparse_model import SparseControlAffineGP
+
+    return functools.partial(SparseControlAffineGP, num_inducing=config.inducing_points)
+
+
+def fit_with_config(
+    components: Components, model: Any, *, batch_size: int | None = None
+) -> tuple[Any, Any]:
+    """:func:`~flatgp_torch.fit_gp` of ``model`` with the config's optimiser and thread count
+    (``batch_size``: the sparse model's minibatch)."""
+    import torch
+
+    from flatgp_torch.gp.fit import fit_gp
+
+    config = components.config.gp
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        with threadpool_limits(limits=config.threads):
+            return fit_gp(
+                model,
+                iterations=config.iterations,
+                lr=config.lr,
+                restarts=config.restarts,
+                seed=components.config.training.seed,
+                optimizer=config.optimizer,
+                max_cholesky_size=config.max_cholesky_size,
+                progress=sys.stderr.isatty(),
+                batch_size=batch_size,
+            )
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def fit_inverse(components: Components, data: TrainingData) -> Any:
+    r"""The inverse GP of [5] on ``data``: inputs :math:`(z_i, v_i)`, targets
+    :math:`\hat\psi(z_i, u_i) - v_i`, with the forward fit's optimiser settings."""
+    import torch
+
+    from flatgp_torch.gp.inverse_model import InverseGP, inverse_training_set
+
+    inputs, targets = inverse_training_set(data.z, data.u, data.v, components.nominal)
+    model = InverseGP(torch.from_numpy(inputs), torch.from_numpy(targets)).double()
+    return fit_with_config(components, model)[0]
+
+
+def hyperparameters(model: Any) -> dict[str, Any]:
+    """The learned hyperparameters, constrained (actual) values, by parameter name (without a
+    sparse GP's inducing points and variational distribution: they are in the posterior file)."""
+    values = {}
+    for name, raw, constraint in model.named_parameters_and_constraints():
+        if name.startswith("variational_strategy."):
+            continue
+        value = constraint.transform(raw) if constraint is not None else raw
+        values[name.replace("raw_", "")] = value.detach().cpu().double().numpy().tolist()
+    return values
+
+
+#: Steps of a sparse fit's minibatch ELBO trace kept in the summary.
+_TRACE_POINTS = 50
+
+
+def fit_summary(record: Any, sparse: bool = False) -> dict[str, Any]:
+    """Final marginal log-likelihood per data point of every restart (a sparse GP: its ELBO per
+    data point, and the best restart's minibatch ELBO trace, at most ``_TRACE_POINTS`` steps evenly
+    spaced), and fit bookkeeping."""
+    fit = {
+        f"final_{'elbo' if sparse else 'mll'}_per_point": (-np.asarray(record.final_loss)).tolist(),
+        "best_restart": int(record.best),
+        "batch_sizes": list(record.batch_sizes),
+        "optimizer": record.optimizer,
+        "jitter": float(record.jitter),
+        "wall_time_s": round(float(record.wall_time_s), 3),
+    }
+    if sparse:
+        trace = -np.asarray(record.loss_history)[record.best]
+        steps = np.linspace(0, len(trace) - 1, min(_TRACE_POINTS, len(trace))).round().astype(int)
+        fit["elbo_per_point_trace"] = {"step": steps.tolist(), "elbo": trace[steps].tolist()}
+    return fit
