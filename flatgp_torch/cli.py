@@ -17,6 +17,7 @@ Exit codes: 0 success, 1 internal error, 2 bad input, 130 interrupted, 143 termi
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -245,6 +246,20 @@ def _warn_ignored_overrides(prog: str, stage: str, overrides: Sequence[str]) -> 
         print(f"{prog}: warning: --set {text}: not read by {stage}", file=sys.stderr)
 
 
+def _sweeps(texts: Sequence[str]) -> list[str]:
+    """``--sweep KEY=[...]`` options as the one override ``evaluation.sweeps={KEY: [...], ...}``
+    (checked by :func:`flatgp_torch.pipelines.sweeps.parse_sweep`: a bad one is a ConfigError)."""
+    if not texts:
+        return []
+    from flatgp_torch.pipelines.sweeps import parse_sweep
+
+    sweeps = dict(parse_sweep(text) for text in texts)
+    if len(sweeps) != len(texts):
+        raise config_module.ConfigError("--sweep", "a key is swept twice")
+    mapping = {key: list(values) for key, values in sweeps.items()}
+    return [f"evaluation.sweeps={json.dumps(mapping)}"]
+
+
 def _invocation(argv: Sequence[str] | None, script: str) -> tuple[str, list[str]]:
     """Program name and arguments: from ``sys.argv`` when ``argv`` is ``None``."""
     if argv is None:
@@ -271,7 +286,8 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 
 
 def evaluate_main(argv: Sequence[str] | None = None) -> int:
-    """``evaluate.py CONFIG [--posterior PATH] [--set KEY=VALUE ...] [--out DIR] [--overwrite]``."""
+    """``evaluate.py CONFIG [--posterior PATH] [--set KEY=VALUE ...] [--sweep KEY=[V, ...] ...]
+    [--out DIR] [--overwrite]``."""
     prog, argv = _invocation(argv, "evaluate.py")
 
     def prepare() -> tuple[RunDirectory, Callable[[], object]]:
@@ -282,8 +298,17 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
             default=None,
             help="posterior.safetensors (default: the latest training run of this config)",
         )
+        parser.add_argument(
+            "--sweep",
+            action="append",
+            default=[],
+            dest="sweeps",
+            metavar="KEY=[V1,V2,...]",
+            help="evaluate at each of these values of KEY (repeatable: the cartesian product;"
+            " replaces the config's evaluation.sweeps)",
+        )
         args = parser.parse_args(argv)
-        config = config_module.load_config(args.config, args.overrides)
+        config = config_module.load_config(args.config, [*args.overrides, *_sweeps(args.sweeps)])
         from flatgp_torch.pipelines import evaluate as evaluate_pipeline
 
         setup = evaluate_pipeline.prepare_evaluation(config, args.posterior)

@@ -186,6 +186,12 @@ class KernelConfig:
     min_lengthscale: float | None = field(default=None, metadata=POSITIVE)
 
 
+#: Optimiser steps of one fit: a bound that catches a typo (``1e23``) before a run that would
+#: never end; a longer fit is a config of several runs.
+MAX_ITERATIONS = 100_000
+_ITERATIONS = check(f"in [1, {MAX_ITERATIONS}]", lambda v: 1 <= v <= MAX_ITERATIONS)
+
+
 @dataclass(frozen=True)
 class GpConfig:
     r"""The control-affine GP and its exact marginal-likelihood fit.
@@ -209,7 +215,7 @@ class GpConfig:
     alpha_kernel: KernelConfig = field(default_factory=KernelConfig)
     beta_kernel: KernelConfig = field(default_factory=KernelConfig)
     nominal_mean: bool = True
-    iterations: int = field(default=100, metadata=at_least(1))
+    iterations: int = field(default=100, metadata=_ITERATIONS)
     lr: float = field(default=1.0, metadata=POSITIVE)
     restarts: int = field(default=4, metadata=at_least(1))
     optimizer: Literal["adam", "lbfgs"] = "lbfgs"

@@ -112,7 +112,8 @@ def test_paper_config_states_the_paper_values() -> None:
         ({"gp": {"nominal_mean": 1}}, "gp.nominal_mean: expected true or false, got 1 (int)"),
         ({"gp": {"lr": True}}, "gp.lr: expected a finite number, got True (bool)"),
         ({"gp": {"lr": -0.1}}, "gp.lr: must be > 0, got -0.1"),
-        ({"gp": {"iterations": 0}}, "gp.iterations: must be >= 1, got 0"),
+        ({"gp": {"iterations": 0}}, "gp.iterations: must be in [1, 100000], got 0"),
+        ({"gp": {"iterations": 10**23}}, f"gp.iterations: must be in [1, 100000], got {10**23}"),
         (
             {"gp": {"alpha_kernel": {"nu": 2}}},
             "gp.alpha_kernel.nu: expected one of [0.5, 1.5, 2.5], got 2",

@@ -63,7 +63,7 @@ from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.inverse_posterior_file import write_inverse_posterior_file
 from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.pipelines.collect import collect_training_data, with_targets
-from flatgp_torch.pipelines.components import Components, build_components
+from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
 from flatgp_torch.pipelines.gp_fits import fit_forward, fit_inverse, fit_summary, hyperparameters
 from flatgp_torch.pipelines.inverse_check import inverse_check, robust_settings
 from flatgp_torch.pipelines.posterior_check import (
@@ -79,7 +79,10 @@ from flatgp_torch.pipelines.run_posteriors import (
     posterior_metadata,
     uses_inverse_gp,
 )
-from flatgp_torch.pipelines.run_warnings import posterior_check_warnings
+from flatgp_torch.pipelines.run_warnings import (
+    posterior_check_warnings,
+    reference_feasibility_warnings,
+)
 from flatgp_torch.pipelines.seed_runs import (
     SEED_RUNS_KEY,
     SeedRun,
@@ -273,9 +276,18 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
         }
         if inverse_needed:
             summary["inverse_gp"] = main["inverse_gp"]
-        summary["warnings"] = posterior_check_warnings(
-            {name: summary[name] for name in samples}, summary["beta_half"]
-        )
+        summary["warnings"] = [
+            *reference_feasibility_warnings(
+                "training.reference",
+                reference_from_config(training.reference, "training.reference"),
+                components.plant,
+                duration=training.duration,
+                dt=training.control_dt,
+            ),
+            *posterior_check_warnings(
+                {name: summary[name] for name in samples}, summary["beta_half"]
+            ),
+        ]
     with run.stage("figures"):
         _figures(run, full, all_checks[targets[0]])
     summary["wall_times_s"] = {key: round(value, 3) for key, value in run.timings.items()}
@@ -332,4 +344,4 @@ def _print_summary(run: RunDirectory, summary: dict[str, Any]) -> None:
     print(f"  wall times             {times}")
     print(f"  posterior              {run.path / POSTERIOR_FILE}")
     for warning in summary["warnings"]:
-        print(f"warning: {warning}", file=sys.stderr)
+        print(f"train: warning: {warning}", file=sys.stderr)

@@ -73,8 +73,10 @@ def test_every_training_seed_is_evaluated_and_rows_match_for_1_and_2_workers(
 
 
 def test_a_sweep_repeats_the_grid_per_value_and_applies_it(trained: Path, tmp_path: Path) -> None:
-    sweep = "evaluation.sweeps={controllers.3.params.rho: [1.0, 1000000.0]}"
-    rows = _evaluate(trained, tmp_path / "sweep", sweep)
+    out = tmp_path / "sweep"
+    sweep = ["--sweep", "controllers.3.params.rho=[1.0, 1e6]"]  # the CLI form of DESIGN §5
+    assert evaluate_main([str(QUICK), *_options(trained), *sweep, "--out", str(out)]) == 0
+    rows = read_results(out)
     plain = _evaluate(trained, tmp_path / "plain")
     assert len(rows) == 2 * len(plain)
     values = {row["sweep"]["controllers.3.params.rho"] for row in rows}
@@ -136,3 +138,22 @@ def test_each_training_seed_trains_every_target_and_each_panel_reads_its_own(
     for seed, directory in ((0, train), (1, seed_dir)):
         assert f"| true | {directory / 'posterior_exact.safetensors'} | exact | {seed} |" in text
         assert f"| ekf | {directory / 'posterior.safetensors'} | ekf | {seed} |" in text
+
+
+@pytest.mark.parametrize(
+    ("sweeps", "named"),
+    [
+        (["gp.lr=[0.1, 1.0]"], "gp.lr"),
+        (["controllers.3.params.rho=[]"], "controllers.3.params.rho"),
+        (["controllers.3.params.rho=625"], "controllers.3.params.rho"),
+        (["evaluation.duration=[1.0]", "evaluation.duration=[2.0]"], "--sweep"),
+    ],
+)
+def test_a_bad_sweep_option_is_one_line_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], sweeps: list[str], named: str
+) -> None:
+    options = [part for text in sweeps for part in ("--sweep", text)]
+    code = evaluate_main([str(QUICK), *_options(tmp_path / "runs"), *options])
+    assert code == 2 and not (tmp_path / "runs").exists()
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert named in line
