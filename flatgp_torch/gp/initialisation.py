@@ -32,7 +32,7 @@ from flatgp_torch.gp.defaults import (
 )
 from flatgp_torch.gp.kernels import ControlAffineKernel
 
-__all__ = ["default_block", "default_likelihood", "initialise_from_data"]
+__all__ = ["InitialisedFromData", "default_block", "default_likelihood", "initialise_from_data"]
 
 _NOISE_FRACTION = 1e-2
 _MIN_TARGET_SECOND_MOMENT = 1e-12
@@ -152,3 +152,29 @@ def initialise_from_data(
                 )
             noise = (_NOISE_FRACTION * second_moment).clamp_min(10 * NOISE_LOWER_BOUND)
             likelihood_module.noise = noise.unsqueeze(-1)
+
+
+class InitialisedFromData:
+    """The :meth:`initialise_from_data` method of the control-affine models (exact and sparse):
+    the rule of :func:`initialise_from_data` on the model's ``train_inputs[0]``,
+    ``train_targets``, ``covar_module``, ``mean_module`` and ``likelihood``."""
+
+    def initialise_from_data(
+        self, *, alpha: bool = True, beta: bool = True, likelihood: bool = True
+    ) -> None:
+        r"""Set the hyperparameters of the selected modules to the data-driven values.
+
+        The constructor calls this for the default modules only; call it to initialise
+        user-supplied blocks the same way (see :func:`initialise_from_data` for the rule and
+        what the blocks must be).
+        """
+        initialise_from_data(
+            self.train_inputs[0],  # type: ignore[attr-defined]
+            self.train_targets,  # type: ignore[attr-defined]
+            kernel=self.covar_module,  # type: ignore[attr-defined]
+            mean_module=self.mean_module,  # type: ignore[attr-defined]
+            likelihood_module=self.likelihood,  # type: ignore[attr-defined]
+            alpha=alpha,
+            beta=beta,
+            likelihood=likelihood,
+        )

@@ -23,7 +23,7 @@ from gpytorch.likelihoods import Likelihood
 from gpytorch.means import Mean, ZeroMean
 from linear_operator.utils.cholesky import psd_safe_cholesky
 
-from flatgp_torch.gp.initialisation import default_block, default_likelihood, initialise_from_data
+from flatgp_torch.gp.initialisation import InitialisedFromData, default_block, default_likelihood
 from flatgp_torch.gp.kernels import ControlAffineKernel
 from flatgp_torch.gp.training_data import validated_training_data
 
@@ -42,7 +42,7 @@ class AlphaBetaPosterior(NamedTuple):
     covariance: torch.Tensor
 
 
-class ControlAffineGP(gpytorch.models.ExactGP):
+class ControlAffineGP(InitialisedFromData, gpytorch.models.ExactGP):
     r"""Exact GP on :math:`x = [z, u]` with the control-affine kernel and an optional affine mean.
 
     Defaults: ``ScaleKernel(RBFKernel(ard_num_dims=n))`` for :math:`k_\alpha` and for each
@@ -104,27 +104,6 @@ class ControlAffineGP(gpytorch.models.ExactGP):
     def batch_shape(self) -> torch.Size:
         """Batch shape of the independent GPs (leading dimensions of the training data)."""
         return self.train_inputs[0].shape[:-2]
-
-    def initialise_from_data(
-        self, *, alpha: bool = True, beta: bool = True, likelihood: bool = True
-    ) -> None:
-        r"""Set the hyperparameters of the selected modules to the data-driven values.
-
-        The constructor calls this for the default modules only; call it to initialise
-        user-supplied blocks the same way (see
-        :func:`~flatgp_torch.gp.initialisation.initialise_from_data` for the rule and what the
-        blocks must be).
-        """
-        initialise_from_data(
-            self.train_inputs[0],
-            self.train_targets,
-            kernel=self.covar_module,
-            mean_module=self.mean_module,
-            likelihood_module=self.likelihood,
-            alpha=alpha,
-            beta=beta,
-            likelihood=likelihood,
-        )
 
     def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))

@@ -36,7 +36,7 @@ from gpytorch.likelihoods import Likelihood
 from gpytorch.means import Mean, ZeroMean
 from gpytorch.variational import CholeskyVariationalDistribution, VariationalStrategy
 
-from flatgp_torch.gp.initialisation import default_block, default_likelihood, initialise_from_data
+from flatgp_torch.gp.initialisation import InitialisedFromData, default_block, default_likelihood
 from flatgp_torch.gp.kernels import ControlAffineKernel
 from flatgp_torch.gp.training_data import validated_training_data
 
@@ -46,7 +46,7 @@ DEFAULT_NUM_INDUCING = 256
 """Default number of inducing points :math:`M`."""
 
 
-class SparseControlAffineGP(gpytorch.models.ApproximateGP):
+class SparseControlAffineGP(InitialisedFromData, gpytorch.models.ApproximateGP):
     r"""SVGP on :math:`x = [z, u]` with the control-affine kernel, learned inducing points and a whitened
     ``CholeskyVariationalDistribution``.
 
@@ -133,21 +133,6 @@ class SparseControlAffineGP(gpytorch.models.ApproximateGP):
     def num_inducing(self) -> int:
         """:math:`M`, the number of inducing points."""
         return self.variational_strategy.inducing_points.size(-2)
-
-    def initialise_from_data(
-        self, *, alpha: bool = True, beta: bool = True, likelihood: bool = True
-    ) -> None:
-        r"""The data-driven initialisation of :func:`~flatgp_torch.gp.initialisation.initialise_from_data`."""
-        initialise_from_data(
-            self._train_x,
-            self._train_y,
-            kernel=self.covar_module,
-            mean_module=self.mean_module,
-            likelihood_module=self.likelihood,
-            alpha=alpha,
-            beta=beta,
-            likelihood=likelihood,
-        )
 
     def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
