@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +18,7 @@ from flatgp_torch.gp.np_kernels import StationaryKernel
 from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.systems import make_system
 from tests.helpers.gp_models import assert_matches_gpytorch, block, gpytorch_predict, make_model
+from tests.helpers.no_torch import run_without_torch
 
 
 @pytest.mark.parametrize(("m", "num_train"), [(1, 60), (2, 60), (1, 600)])
@@ -225,29 +222,12 @@ def test_load_and_query_without_torch(tmp_path, rng):
     model = make_model(rng, mean=ConstantMean())
     path = export_posterior(model, tmp_path / "p.safetensors")
     z = rng.uniform(-2, 2, (6, 2))
-    script = textwrap.dedent(
-        f"""
-        import json, sys
-
-        class BlockTorch:
-            def find_spec(self, name, path=None, target=None):
-                if name == "torch" or name.startswith("torch."):
-                    raise ImportError("torch is blocked in this test")
-                return None
-
-        sys.meta_path.insert(0, BlockTorch())
-        import flatgp_torch
-        posterior = flatgp_torch.load_posterior({str(path)!r})
-        gammas = posterior.gammas({z.tolist()!r})
-        assert "torch" not in sys.modules and "gpytorch" not in sys.modules
-        print(json.dumps(gammas.tolist()))
-        """
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=False
-    )
-    assert result.returncode == 0, result.stderr
-    gammas = np.array(json.loads(result.stdout))
+    code = f"""
+import flatgp_torch
+posterior = flatgp_torch.load_posterior({str(path)!r})
+result = posterior.gammas({z.tolist()!r}).tolist()
+"""
+    gammas = np.array(run_without_torch(code))
     mean_0, var_0 = gpytorch_predict(model, z, np.zeros((6, 1)))
     np.testing.assert_allclose(gammas[:, 0], mean_0, rtol=1e-8)
     np.testing.assert_allclose(gammas[:, 2], var_0, rtol=1e-8)

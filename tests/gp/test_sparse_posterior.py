@@ -4,9 +4,6 @@ and against the exact posterior when the inducing points are the training inputs
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -22,6 +19,7 @@ from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.gp.posterior_file import read_posterior_file
 from flatgp_torch.gp.sparse_model import SparseControlAffineGP
 from tests.helpers.gp_models import control_affine_data
+from tests.helpers.no_torch import run_without_torch
 
 DTYPE = torch.float64
 
@@ -194,29 +192,13 @@ def test_loading_a_sparse_posterior_never_imports_torch(tmp_path) -> None:
     model = _fitted(1, False, False)
     path = export_posterior(model, tmp_path / "sparse.safetensors")
     z, u = _queries(1, 5, seed=11)
-    script = textwrap.dedent(
-        f"""
-        import json, sys
-
-        class BlockTorch:
-            def find_spec(self, name, path=None, target=None):
-                if name == "torch" or name.startswith("torch."):
-                    raise ImportError("torch is blocked in this test")
-                return None
-
-        sys.meta_path.insert(0, BlockTorch())
-        import flatgp_torch
-        posterior = flatgp_torch.load_posterior({str(path)!r})
-        mean, var = posterior.predict({z.tolist()!r}, {u.tolist()!r})
-        assert "torch" not in sys.modules and "gpytorch" not in sys.modules
-        print(json.dumps([mean.tolist(), var.tolist()]))
-        """
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=False
-    )
-    assert result.returncode == 0, result.stderr
-    mean, var = json.loads(result.stdout)
+    code = f"""
+import flatgp_torch
+posterior = flatgp_torch.load_posterior({str(path)!r})
+mean, var = posterior.predict({z.tolist()!r}, {u.tolist()!r})
+result = [mean.tolist(), var.tolist()]
+"""
+    mean, var = run_without_torch(code)
     reference_mean, reference_var = _gpytorch_latent(model, z, u)
     np.testing.assert_allclose(mean, reference_mean, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(var, reference_var, rtol=1e-8, atol=1e-10)
