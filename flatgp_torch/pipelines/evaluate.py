@@ -347,6 +347,7 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
     bounds = bound_coverage_record(outcomes)
     context_section = {
         "config": config.output.name,
+        "input_units": list(setup.components.plant.input_units),
         "config_hash": run.manifest.get("config_hash"),
         "posterior": str(setup.posterior_path),
         "models": [

@@ -89,11 +89,17 @@ def _not_comparable(topic: str, paper: str, needs: str) -> Claim:
 
 
 def _error_claim(
-    table: ErrorTable, ours: str, theirs: str, paper: str, threshold: float | None
+    table: ErrorTable,
+    ours: str,
+    theirs: str,
+    paper: str,
+    threshold: float | None,
+    input_unit: str,
 ) -> Claim:
     r"""``ours`` vs ``theirs`` in ``table``; reproduced when the change is ``< 0`` (threshold
     ``None``) or ``<= threshold`` percent."""
-    topic = f"{display_name(ours)} vs {display_name(theirs)}, {bounds_text(table.bounds)}"
+    bounds = bounds_text(table.bounds, input_unit)
+    topic = f"{display_name(ours)} vs {display_name(theirs)}, {bounds}"
     shared = [
         s
         for s in table.scenarios
@@ -181,15 +187,18 @@ def _time_claim(
     return Claim(topic, measured, paper, ratio, verdict, reason, f"{ratio:.3g}x")
 
 
-def claims(rows: Sequence[Mapping[str, object]], state_feedback: str) -> list[Claim]:
-    """The paper's Section V claims, measured on the rows run with ``state_feedback``."""
+def claims(
+    rows: Sequence[Mapping[str, object]], state_feedback: str, input_unit: str = ""
+) -> list[Claim]:
+    """The paper's Section V claims, measured on the rows run with ``state_feedback``; bounds are
+    named in ``input_unit`` (see :func:`~flatgp_torch.report.labels.bounds_text`)."""
     clean = validate_rows(rows)
     result = []
     for table in error_tables(clean):
         if table.state_feedback != state_feedback:
             continue
         if table.bounds is None:
-            result.append(_error_claim(table, "socp", "robust_lqr", "up to -90%", None))
+            result.append(_error_claim(table, "socp", "robust_lqr", "up to -90%", None, input_unit))
         else:
             result.append(
                 _error_claim(
@@ -198,6 +207,7 @@ def claims(rows: Sequence[Mapping[str, object]], state_feedback: str) -> list[Cl
                     "robust_lqr",
                     "nearly as good; up to -85% away from the training data",
                     NEARLY_AS_GOOD,
+                    input_unit,
                 )
             )
             result.append(
@@ -207,11 +217,17 @@ def claims(rows: Sequence[Mapping[str, object]], state_feedback: str) -> list[Cl
                     "constrained_qp",
                     "significantly better (Section VI)",
                     SIGNIFICANTLY_BETTER,
+                    input_unit,
                 )
             )
         result.append(
             _error_claim(
-                table, "socp", "nominal_lqr", "lower error than the nominal model alone", None
+                table,
+                "socp",
+                "nominal_lqr",
+                "lower error than the nominal model alone",
+                None,
+                input_unit,
             )
         )
     summaries = time_summaries(clean, state_feedback)

@@ -183,7 +183,7 @@ def _saturation_note(table: ErrorTable) -> list[str]:
     ]
 
 
-def _error_section(table: ErrorTable, figures_dir: Path, unit: str) -> list[str]:
+def _error_section(table: ErrorTable, figures_dir: Path, unit: str, input_unit: str) -> list[str]:
     panel = "a" if table.bounds is None else "b"
     body = _scenario_rows(table, lambda s, c: format_interval(table.cells[s, c]))
     body.append(["average over scenarios"] + [f"{table.average(c):.4g}" for c in table.controllers])
@@ -202,10 +202,11 @@ def _error_section(table: ErrorTable, figures_dir: Path, unit: str) -> list[str]
         groups=[f"A = {a:g}\nω = {w:g}" for a, w in table.scenarios],
         series=series,
         ylabel="mean |y - y_ref|",
-        title=f"Figure 2 ({panel}): {bounds_text(table.bounds)} ({table.state_feedback})",
+        title=f"Figure 2 ({panel}): {bounds_text(table.bounds, input_unit)} ({table.state_feedback})",
     )
     return [
-        f"### Figure 2 ({panel}): mean absolute tracking error, {bounds_text(table.bounds)}",
+        f"### Figure 2 ({panel}): mean absolute tracking error, "
+        f"{bounds_text(table.bounds, input_unit)}",
         "",
         *markdown_table(["scenario", *map(display_name, table.controllers)], body),
         _interval_note([cell.n for cell in table.cells.values()], unit),
@@ -284,7 +285,9 @@ def _claims_section(measured: Sequence[Claim]) -> list[str]:
     ]
 
 
-def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) -> list[str]:
+def _trace_section(
+    traces: Sequence[Trace], feedback: str, figures_dir: Path, input_unit: str
+) -> list[str]:
     scenarios: dict[tuple[object, ...], dict[str, Trace]] = {}
     for trace in sorted(traces, key=lambda tr: (tr.training_seed or 0, tr.seed), reverse=True):
         key = (trace.bounds, trace.amplitude, trace.omega)
@@ -299,7 +302,7 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
         order = controller_order(list(by_controller))
         chosen = [by_controller[c] for c in order]
         stem = f"{feedback}_{_slug(bounds)}_A{amplitude:g}_w{omega:g}"
-        title = f"A = {amplitude:g}, ω = {omega:g}, {bounds_text(bounds)} ({feedback})"
+        title = f"A = {amplitude:g}, ω = {omega:g}, {bounds_text(bounds, input_unit)} ({feedback})"
         first = chosen[0]
         line_plot(
             figures_dir / f"tracking_{stem}.png",
@@ -329,7 +332,7 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
                 for tr in chosen
             ],
             bounds=[b for b in bounds or () if b is not None],
-            ylabel="u",
+            ylabel=f"u [{input_unit}]" if input_unit else "u",
             title=title,
         )
         seeds = ", ".join(
@@ -339,7 +342,7 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
         )
         body.append(
             [
-                f"{scenario_text((amplitude, omega))}, {bounds_text(bounds)}",
+                f"{scenario_text((amplitude, omega))}, {bounds_text(bounds, input_unit)}",
                 f"[tracking](figures/tracking_{stem}.png)",
                 f"[error](figures/error_{stem}.png)",
                 f"[input](figures/input_{stem}.png)",
@@ -353,6 +356,14 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
     ]
 
 
+def _input_unit(context: Mapping[str, object]) -> str:
+    """The unit of a single-input plant's input, ``context["input_units"]`` (``""`` if absent)."""
+    units = context.get("input_units")
+    if isinstance(units, (list, tuple)) and len(units) == 1 and isinstance(units[0], str):
+        return units[0]
+    return ""
+
+
 def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: dict) -> Path:
     """Write ``run_dir/report.md`` and ``run_dir/figures/*.png``; return the report's path.
 
@@ -363,7 +374,8 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     (time per step, log axis, std whiskers), the paper's claims restated as measured numbers,
     the guarantee checks, and tracking / input plots of ``traces`` (lowest seed per controller
     and scenario). ``context`` (run metadata; ``context["training"]`` a training summary with
-    held-out bound coverage; ``context["warnings"]`` lines shown first) is rendered as far as it goes. Every file is written atomically,
+    held-out bound coverage; ``context["warnings"]`` lines shown first; ``context["input_units"]``
+    the plant's input units, shown with every bound) is rendered as far as it goes. Every file is written atomically,
     the figures before the report.
     """
     clean = validate_rows(rows)
@@ -402,6 +414,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
         lines += [f"The tables below are those of the first sweep point ({point}); the sweep "
                   "is summarised in its own section at the end.", ""]  # fmt: skip
     unit = interval_unit(headline)
+    input_unit = _input_unit(context)
     lines += seed_count_note(headline)
     settings = [f for f in STATE_FEEDBACK if any(row["state_feedback"] == f for row in headline)]
     lines += [
@@ -410,7 +423,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
         f"How to read this: every number is computed from the cells of the tables below (each "
         f"the mean over {unit}); a verdict's reason states the comparison it rests on.",
         "",
-        *verdict_table({f"{f} feedback": claims(headline, f) for f in settings}),
+        *verdict_table({f"{f} feedback": claims(headline, f, input_unit) for f in settings}),
     ]
     tables = error_tables(headline)
     for feedback in STATE_FEEDBACK:
@@ -419,9 +432,9 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
         lines += [f"## {_FEEDBACK_TITLES[feedback]}", ""]
         for table in tables:
             if table.state_feedback == feedback:
-                lines += _error_section(table, figures_dir, unit)
+                lines += _error_section(table, figures_dir, unit, input_unit)
         lines += _time_section(time_summaries(headline, feedback), feedback, figures_dir)
-        lines += _claims_section(claims(headline, feedback))
+        lines += _claims_section(claims(headline, feedback, input_unit))
         lines += guarantee_section(guarantee_summaries(headline, feedback))
         lines += _trace_section(
             [
@@ -431,6 +444,7 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
             ],
             feedback,
             figures_dir,
+            input_unit,
         )
     lines += sweep_section(clean, figures_dir)
     return atomic_write_text(run_dir / "report.md", "\n".join(lines))

@@ -51,16 +51,25 @@ def bounds_sort_key(bounds: Bounds | None) -> tuple[int, float, float]:
     return (1, -math.inf if low is None else low, math.inf if high is None else high)
 
 
-def bounds_text(bounds: Bounds | None) -> str:
-    """``no input bounds``, ``u <= 1``, ``-1 <= u`` or ``-1 <= u <= 1``."""
+def bounds_text(bounds: Bounds | None, unit: str = "") -> str:
+    """``no input bounds``, ``u <= 1``, ``-1 <= u`` or ``-1 <= u <= 1``, followed by the input's
+    ``unit`` when given; an angle in ``rad`` also in degrees: ``-0.261799 <= u <= 0.261799 rad
+    (-15 to 15 deg)``."""
     if bounds is None:
         return "no input bounds"
     low, high = bounds
     if low is None:
-        return f"u <= {high:g}"
-    if high is None:
-        return f"{low:g} <= u"
-    return f"{low:g} <= u <= {high:g}"
+        text = f"u <= {high:g}"
+    elif high is None:
+        text = f"{low:g} <= u"
+    else:
+        text = f"{low:g} <= u <= {high:g}"
+    if not unit:
+        return text
+    if unit != "rad":
+        return f"{text} {unit}"
+    degrees = [f"{math.degrees(b):.4g}" for b in (low, high) if b is not None]
+    return f"{text} rad ({' to '.join(degrees)} deg)"
 
 
 def scenario_text(scenario: Scenario) -> str:

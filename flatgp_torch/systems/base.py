@@ -168,12 +168,16 @@ class FlatSystem(abc.ABC):
     flat_orders: ClassVar[tuple[int, ...]]
     num_outputs: ClassVar[int]
     num_inputs: ClassVar[int] = 1
+    #: Unit of each input channel (``"rad"``, ``"N m"``, ``""`` for a normalised one), shown next
+    #: to input bounds in reports; empty when a subclass does not declare them.
+    input_units: ClassVar[tuple[str, ...]] = ()
     Params: ClassVar[type]
     TRUE_PARAMS: ClassVar[Any]
     NOMINAL_PARAMS: ClassVar[Any]
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
-        """Derive ``flat_order`` from ``flat_orders`` (or the converse) and ``num_outputs``."""
+        """Derive ``flat_order`` from ``flat_orders`` (or the converse) and ``num_outputs``; check
+        that ``input_units``, when declared, has one unit per input."""
         super().__init_subclass__(**kwargs)
         if "flat_orders" in cls.__dict__:
             cls.flat_order = sum(cls.flat_orders)
@@ -181,6 +185,11 @@ class FlatSystem(abc.ABC):
             cls.flat_orders = (cls.flat_order,)
         if hasattr(cls, "flat_orders"):
             cls.num_outputs = len(cls.flat_orders)
+        if cls.input_units and len(cls.input_units) != cls.num_inputs:
+            raise TypeError(
+                f"{cls.__name__}.input_units: {len(cls.input_units)} units for "
+                f"{cls.num_inputs} inputs"
+            )
 
     @property
     def output_indices(self) -> tuple[int, ...]:

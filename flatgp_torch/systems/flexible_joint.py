@@ -87,6 +87,7 @@ class FlexibleJoint(FlatSystem):
     name: ClassVar[str] = "flexible_joint"
     state_dim: ClassVar[int] = 4
     flat_order: ClassVar[int] = 4
+    input_units: ClassVar[tuple[str, ...]] = ("",)  # motor torque, normalised units
     Params: ClassVar[type] = FlexibleJointParams
     TRUE_PARAMS: ClassVar[FlexibleJointParams] = FlexibleJointParams(
         link_inertia=1.0,

@@ -52,6 +52,7 @@ class Pendulum(FlatSystem):
     name: ClassVar[str] = "pendulum"
     state_dim: ClassVar[int] = 2
     flat_order: ClassVar[int] = 2
+    input_units: ClassVar[tuple[str, ...]] = ("N m",)  # joint torque
     Params: ClassVar[type] = PendulumParams
     TRUE_PARAMS: ClassVar[PendulumParams] = PendulumParams(
         mass=1.0, length=0.5, damping=0.1, gravity=9.81

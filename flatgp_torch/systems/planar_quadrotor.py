@@ -87,6 +87,7 @@ class PlanarQuadrotor(FlatSystem):
     state_dim: ClassVar[int] = 6
     flat_orders: ClassVar[tuple[int, ...]] = (3, 3)
     num_inputs: ClassVar[int] = 2
+    input_units: ClassVar[tuple[str, ...]] = ("m/s^3", "rad")  # thrust rate, pitch command
     Params: ClassVar[type] = PlanarQuadrotorParams
     TRUE_PARAMS: ClassVar[PlanarQuadrotorParams] = PlanarQuadrotorParams(
         tau=0.2, thrust_gain=1.0, drag=0.3, gravity=9.81

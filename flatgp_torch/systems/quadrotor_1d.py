@@ -57,6 +57,7 @@ class Quadrotor1D(FlatSystem):
     name: ClassVar[str] = "quadrotor_1d"
     state_dim: ClassVar[int] = 3
     flat_order: ClassVar[int] = 3
+    input_units: ClassVar[tuple[str, ...]] = ("rad",)  # pitch command
     Params: ClassVar[type] = Quadrotor1DParams
     TRUE_PARAMS: ClassVar[Quadrotor1DParams] = Quadrotor1DParams(tau=0.2, thrust=10.0, drag=0.3)
     NOMINAL_PARAMS: ClassVar[Quadrotor1DParams] = Quadrotor1DParams(tau=0.15, thrust=7.0, drag=0.0)

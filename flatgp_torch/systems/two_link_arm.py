@@ -87,6 +87,7 @@ class TwoLinkArm(FlatSystem):
     state_dim: ClassVar[int] = 4
     flat_orders: ClassVar[tuple[int, ...]] = (2, 2)
     num_inputs: ClassVar[int] = 2
+    input_units: ClassVar[tuple[str, ...]] = ("N m", "N m")  # joint torques
     Params: ClassVar[type] = TwoLinkArmParams
     TRUE_PARAMS: ClassVar[TwoLinkArmParams] = TwoLinkArmParams(
         mass_1=1.0,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from flatgp_torch.report import labels
@@ -38,6 +40,16 @@ def test_bounds_sort_and_text() -> None:
         "-1 <= u <= 1",
     ]
     assert labels.scenario_text((0.2, 0.35)) == "A = 0.2, omega = 0.35"
+
+
+def test_bounds_text_names_the_unit_and_degrees_for_angles() -> None:
+    fifteen = math.radians(15.0)
+    assert labels.bounds_text((-fifteen, fifteen), "rad") == (
+        f"{-fifteen:g} <= u <= {fifteen:g} rad (-15 to 15 deg)"
+    )
+    assert labels.bounds_text((None, math.pi / 2), "rad") == f"u <= {math.pi / 2:g} rad (90 deg)"
+    assert labels.bounds_text((-2.0, 2.0), "N m") == "-2 <= u <= 2 N m"
+    assert labels.bounds_text(None, "rad") == "no input bounds"
 
 
 @pytest.mark.parametrize(

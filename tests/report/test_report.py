@@ -237,6 +237,24 @@ def test_bounds_never_active_are_stated_next_to_panel_b(tmp_path: Path) -> None:
     )
 
 
+def test_bounds_are_shown_in_the_input_unit_with_degrees(tmp_path: Path) -> None:
+    limit = math.radians(15.0)
+    bounds = {"constrained": True, "u_min": -limit, "u_max": limit}
+    rows = [
+        make_row(controller=controller, omega=omega, mean_abs_error=error, **setting)
+        for setting in ({}, bounds)
+        for controller, error in (("socp", 0.01), ("constrained_qp", 0.03))
+        for omega in OMEGAS
+    ]
+    context = {"input_units": ["rad"]}
+    markdown = report.write_report(tmp_path, rows, [], context).read_text(encoding="utf-8")
+    text = f"{-limit:g} <= u <= {limit:g} rad (-15 to 15 deg)"
+    assert f"### Figure 2 (b): mean absolute tracking error, {text}" in markdown
+    assert f"SOCP vs constrained QP, {text}" in markdown  # the verdict table's topic
+    unitless = report.write_report(tmp_path / "plain", rows, [], {}).read_text(encoding="utf-8")
+    assert "deg" not in unitless
+
+
 def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> None:
     rows = synthetic_rows("true")
     warned = ["GP worse than the nominal model on held_out: RMSE 2.06 vs nominal 0.17"]

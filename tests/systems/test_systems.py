@@ -37,6 +37,21 @@ def system(request: pytest.FixtureRequest) -> FlatSystem:
     return make_system(name, variant=variant)
 
 
+def test_every_system_names_the_unit_of_each_input() -> None:
+    for cls in SYSTEMS.values():
+        assert len(cls.input_units) == cls.num_inputs, cls.name
+    assert Quadrotor1D.input_units == ("rad",)
+
+    class Unitless(Quadrotor1D):
+        input_units = ()
+
+    assert Unitless.input_units == ()
+    with pytest.raises(TypeError, match="input_units: 2 units for 1 inputs"):
+
+        class Wrong(Quadrotor1D):
+            input_units = ("rad", "rad")
+
+
 def test_registry_and_paper_parameters() -> None:
     orders = {name: cls.flat_orders for name, cls in SYSTEMS.items()}
     assert orders == {
