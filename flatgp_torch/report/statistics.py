@@ -69,13 +69,19 @@ class SeedInterval:
 
 
 def seed_interval(values: Sequence[float], level: float = CONFIDENCE) -> SeedInterval:
-    r"""Mean of ``values`` and the half-width :math:`t_{(1+\ell)/2,\,n-1}\,s/\sqrt n`."""
+    r"""Mean of ``values`` and the half-width :math:`t_{(1+\ell)/2,\,n-1}\,s/\sqrt n`.
+
+    Equal values (a deterministic run repeated over seeds) give the mean itself and a half-width
+    of exactly 0, not the rounding error of the floating-point mean and standard deviation.
+    """
     sample = np.asarray(values, dtype=np.float64)
     if sample.ndim != 1 or sample.size == 0:
         raise ValueError(f"values: expected a non-empty 1-D sample, got shape {sample.shape}")
     n = sample.size
     if n == 1:
         return SeedInterval(float(sample[0]), None, 1)
+    if np.all(sample == sample[0]):
+        return SeedInterval(float(sample[0]), 0.0, n)
     quantile = stats.t.ppf(0.5 + level / 2.0, df=n - 1)
     half_width = quantile * sample.std(ddof=1) / math.sqrt(n)
     return SeedInterval(float(sample.mean()), float(half_width), n)

@@ -106,3 +106,11 @@ def test_error_tables_hold_mean_saturation_per_cell() -> None:
 def test_seed_interval_rejects_an_empty_sample() -> None:
     with pytest.raises(ValueError, match=r"values: expected a non-empty 1-D sample"):
         result_statistics.seed_interval([])
+
+
+def test_seed_interval_of_equal_values_is_exactly_the_value_with_zero_width() -> None:
+    value = 0.02707306101245459  # five copies have a floating-point std of 3.9e-18, not 0
+    assert np.std(np.full(5, value), ddof=1) > 0.0
+    interval = result_statistics.seed_interval([value] * 5)
+    assert (interval.mean, interval.half_width, interval.n) == (value, 0.0, 5)
+    assert result_statistics.seed_interval([value, value, 0.03]).half_width > 0.0
