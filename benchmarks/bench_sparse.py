@@ -50,14 +50,13 @@ from flatgp_torch.gp.sparse_arrays import sparse_posterior_arrays
 from flatgp_torch.gp.sparse_model import SparseControlAffineGP
 from flatgp_torch.pipelines.collect import collect_training_data
 from flatgp_torch.pipelines.components import build_components
-from flatgp_torch.pipelines.train import (
+from flatgp_torch.pipelines.gp_fits import fit_forward
+from flatgp_torch.pipelines.posterior_check import (
     PosteriorCheck,
     _beta_half,
-    _fit,
-    _subset,
     evaluation_reference_rollout,
-    split_indices,
 )
+from flatgp_torch.pipelines.train import _subset, split_indices
 
 STATE_DIM = 3
 ROOT = Path(__file__).resolve().parents[1]
@@ -204,7 +203,7 @@ def _train_child(size: int, queue: Any) -> None:
     data = _subset(full, train_index)
     del full
     before_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    model, record = _fit(components, data)
+    model, record = fit_forward(components, data)
     queue.put(
         {
             "N": data.num_points,
@@ -282,7 +281,7 @@ def accuracy(inducing: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name, cfg in (("exact", config), (f"sparse M = {inducing}", sparse_config)):
             start = time.perf_counter()
-            model, _ = _fit(build_components(cfg), data)
+            model, _ = fit_forward(build_components(cfg), data)
             fit_s = time.perf_counter() - start
             posterior = load_posterior(export_posterior(model, Path(tmp) / "p.safetensors"))
             checks[name] = (
