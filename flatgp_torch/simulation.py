@@ -33,6 +33,16 @@ decrease condition (7) of the paper is evaluated on the true plant at every :mat
     \dot e = [z_2, \dots, z_n, \psi(z, u_k)] - [z_{ref,2}, \dots, z_{ref,n}, v_{ref}],
 
 with absolute and relative tolerances ``CLF_TOLERANCE``.
+
+**Several inputs and flat outputs.** For a plant with ``m > 1`` inputs and ``p`` flat outputs of
+orders :math:`(n_1, \dots, n_p)` the same loop runs on vectors: :math:`u_k \in \mathbb R^m` is
+clipped channel by channel to its bounds (``input_bounds``: one ``(u_min, u_max)`` pair or
+``None`` per channel), :math:`v_k \in \mathbb R^p`, the reference is evaluated with the
+orders, the estimator's state is :math:`s = [z, v]` of length :math:`n + p`, and condition (7)
+uses the block-diagonal chains, :math:`\dot e = A e + B (\psi(z, u_k) - v_{ref})`
+(:func:`~flatgp_torch.control.clf.integrator_chain`). The arrays of a :class:`Rollout` gain a
+trailing axis of length ``m`` (inputs) or ``p`` (flat inputs); for ``m = p = 1`` every shape is
+the scalar one.
 """
 
 from __future__ import annotations
@@ -48,7 +58,7 @@ from numpy.typing import ArrayLike, NDArray
 from flatgp_torch.references import Reference
 from flatgp_torch.sensors import Sensor
 from flatgp_torch.systems import FlatSystem
-from flatgp_torch.systems.base import check_input_bounds
+from flatgp_torch.systems.base import InputBounds, check_input_bounds
 from flatgp_torch.systems.integration import integrate_hold, rk4_step
 
 FloatArray = NDArray[np.float64]
@@ -67,18 +77,21 @@ class Estimator(Protocol):
     def z(self) -> FloatArray: ...
 
     @property
-    def v(self) -> float: ...
+    def v(self) -> float | FloatArray: ...
 
     def reset(self, s0: ArrayLike) -> None: ...
 
     def update(self, y: ArrayLike) -> bool: ...
 
-    def predict(self, v_input: float | None = None) -> None: ...
+    def predict(self, v_input: float | FloatArray | None = None) -> None: ...
 
 
 @dataclass(frozen=True, eq=False)
 class Rollout:
     """One closed-loop run; row ``k`` is control instant ``t[k]`` (``T`` rows).
+
+    With ``m > 1`` inputs, ``u``, ``u_commanded`` and ``saturated`` are ``(T, m)``; with ``p > 1``
+    flat outputs, ``v_true``, ``v_ref`` and ``v_hat`` are ``(T, p)``.
 
     Attributes:
         t: ``(T,)`` control instants ``k * control_dt``.
@@ -134,16 +147,28 @@ def _ratio(numerator: float, denominator: float, message: str) -> int:
     return count
 
 
+def _is_numeric(value: Any) -> bool:
+    """A number, or a numeric (bool, integer, float) array such as a per-channel diagnostic."""
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "biuf"
+    return isinstance(value, (int, float, np.number))
+
+
 def _stack_diagnostics(rows: list[dict[str, Any]]) -> dict[str, NDArray[Any]]:
-    """Stack per-step dicts into arrays; a missing entry is NaN (numeric keys) or None."""
+    """Stack per-step dicts into arrays; a missing entry is NaN (numeric keys) or None.
+
+    Per-channel values (arrays of one shape, e.g. ``(m,)``) stack to ``(T, m)``.
+    """
     keys = list(dict.fromkeys(key for row in rows for key in row))
     stacked: dict[str, NDArray[Any]] = {}
     for key in keys:
         values = [row.get(key) for row in rows]
         present = [value for value in values if value is not None]
-        numeric = all(isinstance(value, (int, float, np.number)) for value in present)
+        numeric = all(_is_numeric(value) for value in present)
+        numeric = numeric and len({np.shape(value) for value in present}) <= 1
         if numeric and len(present) < len(values):
-            values = [np.nan if value is None else value for value in values]
+            missing = np.full(np.shape(present[0]), np.nan) if present else np.nan
+            values = [missing if value is None else value for value in values]
         stacked[key] = np.asarray(values) if numeric else np.asarray(values, dtype=object)
     return stacked
 
@@ -154,11 +179,21 @@ def _clf_condition(
     """Condition (7) on the true flat state ``z`` and flat input ``v``: 1.0, 0.0 or NaN."""
     clf = getattr(controller, "clf", None)
     if clf is None:
-        return np.full(v.shape, np.nan)
-    z_dot = np.concatenate([z[..., 1:], v[..., None]], axis=-1)
-    z_ref_dot = np.concatenate([z_ref[..., 1:], v_ref[..., None]], axis=-1)
-    holds = clf.decrease_holds(z - z_ref, z_dot - z_ref_dot, tol=CLF_TOLERANCE, rtol=CLF_TOLERANCE)
+        return np.full(z.shape[:-1], np.nan)
+    if v.ndim == z.ndim:  # several flat outputs: the block-diagonal chains
+        e = z - z_ref
+        e_dot = e @ clf.A.T + (v - v_ref) @ clf.B.T
+    else:
+        z_dot = np.concatenate([z[..., 1:], v[..., None]], axis=-1)
+        z_ref_dot = np.concatenate([z_ref[..., 1:], v_ref[..., None]], axis=-1)
+        e, e_dot = z - z_ref, z_dot - z_ref_dot
+    holds = clf.decrease_holds(e, e_dot, tol=CLF_TOLERANCE, rtol=CLF_TOLERANCE)
     return holds.astype(np.float64)
+
+
+def _flat_inputs(v: FloatArray) -> FloatArray:
+    """Flat inputs ``(B,)`` or ``(B, p)`` as the trailing block of ``s = [z, v]``: ``(B, 1)`` or ``(B, p)``."""
+    return v[:, None] if v.ndim == 1 else v
 
 
 def _run(
@@ -173,7 +208,7 @@ def _run(
     sensor: Sensor | None,
     estimators: Sequence[Estimator] | None,
     seeds: Sequence[int],
-    input_bounds: tuple[float, float] | None,
+    input_bounds: InputBounds,
     process_model: FlatSystem | None,
     batched_controller: bool,
 ) -> list[Rollout]:
@@ -196,12 +231,19 @@ def _run(
     for reference in references:
         if not isinstance(reference, Reference):
             raise TypeError(f"reference must be a Reference, got {type(reference).__name__}")
-    bounds = check_input_bounds(plant.input_bounds if input_bounds is None else input_bounds)
-    u_min, u_max = (-np.inf, np.inf) if bounds is None else bounds
+    m = plant.num_inputs
+    bounds = check_input_bounds(plant.input_bounds if input_bounds is None else input_bounds, m)
+    if m == 1:
+        u_min, u_max = (-np.inf, np.inf) if bounds is None else bounds
+    else:
+        pairs = np.array(bounds if bounds is not None else [(-np.inf, np.inf)] * m)
+        u_min, u_max = pairs[:, 0], pairs[:, 1]
+    input_shape = () if m == 1 else (m,)
 
     batch, n = len(references), plant.flat_order
+    orders = n if plant.num_outputs == 1 else plant.flat_orders
     t = np.arange(steps) * control_dt
-    flats = [reference.flat(t, n) for reference in references]
+    flats = [reference.flat(t, orders) for reference in references]
     z_ref = np.stack([flat[0] for flat in flats])
     v_ref = np.stack([flat[1] for flat in flats])
     if x0 is None:
@@ -216,19 +258,19 @@ def _run(
     k_dim = 0 if sensor is None else sensor.dim
     xs = np.empty((batch, steps, plant.state_dim))
     z_true, z_hat = np.empty((batch, steps, n)), np.empty((batch, steps, n))
-    u_cmd, u_app = np.empty((batch, steps)), np.empty((batch, steps))
-    v_hat = np.full((batch, steps), np.nan)
+    u_cmd, u_app = np.empty((batch, steps, *input_shape)), np.empty((batch, steps, *input_shape))
+    v_hat = np.full((batch, steps, *v_ref.shape[2:]), np.nan)
     measurements = np.empty((batch, steps, k_dim))
     updated = np.zeros((batch, steps), dtype=bool)
     diagnostics: list[list[dict[str, Any]]] = [[] for _ in range(batch)]
     rngs = [np.random.default_rng(seed) for seed in seeds]
 
     controller.reset()
-    u_previous = np.zeros(batch)
+    u_previous = np.zeros((batch, *input_shape))
     if estimators is not None:
         z0 = np.asarray(plant.state_to_flat(x), dtype=np.float64)
         model = plant if process_model is None else process_model
-        s0 = np.concatenate([z0, model.flat_input(z0, u_previous)[:, None]], axis=-1)
+        s0 = np.concatenate([z0, _flat_inputs(model.flat_input(z0, u_previous))], axis=-1)
         for estimator, s in zip(estimators, s0, strict=True):
             estimator.reset(s)
 
@@ -236,7 +278,7 @@ def _run(
         z = np.asarray(plant.state_to_flat(x), dtype=np.float64)
         xs[:, k], z_true[:, k] = x, z
         if sensor is not None:
-            s = np.concatenate([z, plant.flat_input(z, u_previous)[:, None]], axis=-1)
+            s = np.concatenate([z, _flat_inputs(plant.flat_input(z, u_previous))], axis=-1)
             measurements[:, k] = [sensor.measure(s[i], rngs[i]) for i in range(batch)]
         if estimators is not None:
             for i, estimator in enumerate(estimators):
@@ -273,7 +315,10 @@ def _run(
         if estimators is not None:
             v_inputs = None if process_model is None else process_model.flat_input(z_hat[:, k], u)
             for i, estimator in enumerate(estimators):
-                estimator.predict(None if v_inputs is None else float(v_inputs[i]))
+                if v_inputs is None:
+                    estimator.predict(None)
+                else:
+                    estimator.predict(float(v_inputs[i]) if v_inputs.ndim == 1 else v_inputs[i])
         u_previous = u
 
     v_true = np.asarray(plant.flat_input(z_true, u_app), dtype=np.float64)
@@ -312,7 +357,7 @@ def simulate(
     sensor: Sensor | None = None,
     estimator: Estimator | None = None,
     seed: int = 0,
-    input_bounds: tuple[float, float] | None = None,
+    input_bounds: InputBounds = None,
     process_model: FlatSystem | None = None,
 ) -> Rollout:
     """Simulate ``controller`` tracking ``reference`` on the true ``plant`` for ``duration`` s.
@@ -334,6 +379,7 @@ def simulate(
             ``process_model`` (of the plant when there is none).
         seed: seed of ``numpy.random.default_rng`` for the sensor noise and dropout.
         input_bounds: ``(u_min, u_max)``; default ``plant.input_bounds`` (None: unbounded).
+            For ``m > 1`` inputs, one ``(u_min, u_max)`` pair or ``None`` per input.
         process_model: model whose flat input :math:`\\hat\\psi(\\hat z_k, u_k)` is passed
             to ``estimator.predict`` (e.g. the nominal system) and which gives the
             estimator's initial :math:`v_0`; default ``None``.
@@ -372,7 +418,7 @@ def simulate_batch(
     sensor: Sensor | None = None,
     estimators: Sequence[Estimator] | None = None,
     seeds: int | Sequence[int] = 0,
-    input_bounds: tuple[float, float] | None = None,
+    input_bounds: InputBounds = None,
     process_model: FlatSystem | None = None,
 ) -> list[Rollout]:
     """Simulate ``B`` independent rollouts in lockstep; rollout ``i`` equals :func:`simulate`.
@@ -385,7 +431,7 @@ def simulate_batch(
     x0=x0[i], estimator=estimators[i], seed=seeds[i], ...)``.
 
     The plant is integrated for the whole batch at once. The controller is batched when it
-    has ``compute_batch(t, z_hat (B, n), references) -> (u (B,), {key: (B,) array})``, which
+    has ``compute_batch(t, z_hat (B, n), references) -> (u (B,) or (B, m), {key: (B, ...) array})``, which
     must treat rows independently; otherwise ``compute`` is called once per rollout, which is
     equivalent to separate runs only for controllers whose ``compute`` depends on its
     arguments alone (``reset`` is called once for the batch).

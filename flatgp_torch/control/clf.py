@@ -34,6 +34,27 @@ filter (paper Sec. IV-B), with :math:`w = e^\top P B`:
 so the decrease condition :math:`\dot V \le -c_3 V` (paper eq. (7)) reads
 :math:`2 w (v - v_{nom}) \le h` with :math:`h = e^\top (S - c_3 P) e`.
 
+**Several flat outputs.** With :math:`p` outputs of orders :math:`(n_1, \dots, n_p)` the error
+stacks the chains, :math:`e = [e_1, \dots, e_p]` (length :math:`n = \sum_i n_i`), and the
+dynamics are block diagonal,
+
+.. math::
+
+    A = \operatorname{blkdiag}(A_{n_1}, \dots, A_{n_p}) \in \mathbb R^{n \times n}, \qquad
+    B = \operatorname{blkdiag}(b_{n_1}, \dots, b_{n_p}) \in \mathbb R^{n \times p},
+
+with :math:`v \in \mathbb R^p` and :math:`R \in \mathbb R^{p \times p}` (a scalar or a diagonal
+of length :math:`p`). The same Riccati equation, gain :math:`K = R^{-1} B^\top P \in
+\mathbb R^{p \times n}`, :math:`S` and :math:`c_3` hold verbatim, and with :math:`w = B^\top P e
+\in \mathbb R^p` the identity becomes
+
+.. math::
+
+    \dot V = -e^\top S e + 2\, w \cdot (v - v_{nom}), \qquad v_{nom} = v_{ref} - K e .
+
+The Riccati equation is solved for the whole system; with a block-diagonal :math:`Q` and a
+diagonal :math:`R` its solution is block diagonal, the SISO design of each output.
+
 Example:
     >>> clf = lqr_clf(3, Q=[20.0, 15.0, 5.0], R=0.1)
     >>> e = np.array([0.1, -0.2, 0.05])
@@ -45,6 +66,7 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, NamedTuple
@@ -62,39 +84,61 @@ class ClfTerms(NamedTuple):
     r"""What the CLF says about one tracking error :math:`e = z - z_{ref}`, the per-step value.
 
     ``v_nom`` :math:`= v_{ref} - K e` (the outer loop's desired flat input, paper eq. (6)),
-    ``w`` :math:`= e^\top P B` and ``h`` :math:`= e^\top (S - c_3 P) e` of the filter
-    condition (16); all Python floats.
+    ``w`` :math:`= B^\top P e` and ``h`` :math:`= e^\top (S - c_3 P) e` of the filter
+    condition (16); Python floats for one flat output, ``v_nom`` and ``w`` arrays of shape
+    ``(p,)`` for :math:`p > 1` (``h`` is always a float).
     """
 
     e: FloatArray
-    v_nom: float
-    w: float
+    v_nom: float | FloatArray
+    w: float | FloatArray
     h: float
 
 
-def integrator_chain(n: int) -> tuple[FloatArray, FloatArray]:
-    r"""Return :math:`(A, B)` of the order-``n`` integrator chain, shapes ``(n, n)`` and ``(n, 1)``."""
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive integer (the flat order), got {n!r}")
-    a = np.eye(n, k=1)
-    b = np.zeros((n, 1))
-    b[-1, 0] = 1.0
+def integrator_chain(n: int | Sequence[int]) -> tuple[FloatArray, FloatArray]:
+    r"""Return :math:`(A, B)` of the order-``n`` integrator chain, shapes ``(n, n)`` and ``(n, 1)``.
+
+    For a sequence of orders :math:`(n_1, \dots, n_p)`, the block-diagonal chains of the module
+    docstring, shapes ``(n, n)`` and ``(n, p)`` with :math:`n = \sum_i n_i`.
+    """
+    orders = _orders(n)
+    size = sum(orders)
+    a = np.zeros((size, size))
+    b = np.zeros((size, len(orders)))
+    start = 0
+    for output, order in enumerate(orders):
+        a[start : start + order, start : start + order] = np.eye(order, k=1)
+        b[start + order - 1, output] = 1.0
+        start += order
     return a, b
+
+
+def _orders(n: int | Sequence[int]) -> tuple[int, ...]:
+    """``n`` as the tuple of flat orders (one int: one output)."""
+    orders = (n,) if not isinstance(n, Sequence) else tuple(n)
+    if not orders or any(
+        isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1 for k in orders
+    ):
+        raise ValueError(
+            f"n must be a positive integer (the flat order) or a non-empty sequence of them, got {n!r}"
+        )
+    return tuple(int(k) for k in orders)
 
 
 @dataclass(frozen=True, eq=False)
 class ClfDesign:
-    r"""LQR gain and CLF :math:`V(e) = e^\top P e` for the order-:math:`n` integrator chain.
+    r"""LQR gain and CLF :math:`V(e) = e^\top P e` for the (block-diagonal) integrator chains.
 
     All error arguments are arrays of shape ``(..., n)`` (a single error or a batch); the methods
-    return one value per error, shape ``(...)``.
+    return one value per error, shape ``(...)`` (``(..., p)`` for the flat-input-sized values
+    :meth:`w` and :meth:`v_nominal` of :math:`p > 1` outputs).
 
     Attributes:
-        A: ``(n, n)`` integrator chain.
-        B: ``(n, 1)`` input matrix.
+        A: ``(n, n)`` integrator chain(s).
+        B: ``(n, p)`` input matrix.
         Q: ``(n, n)`` state weight, symmetric positive definite.
-        R: ``(1, 1)`` input weight, positive.
-        K: ``(1, n)`` LQR gain :math:`R^{-1} B^\top P`.
+        R: ``(p, p)`` input weight, symmetric positive definite.
+        K: ``(p, n)`` LQR gain :math:`R^{-1} B^\top P`.
         P: ``(n, n)`` stabilising solution of the Riccati equation.
         S: ``(n, n)`` :math:`Q + K^\top R K`.
         c3: decay rate :math:`\lambda_{min}(S) / \lambda_{max}(P)` of the CLF condition.
@@ -116,6 +160,22 @@ class ClfDesign:
         """Flat order (length of the flat state)."""
         return self.A.shape[0]
 
+    @property
+    def p(self) -> int:
+        """Number of flat outputs (length of the flat input)."""
+        return self.B.shape[1]
+
+    @cached_property
+    def flat_orders(self) -> tuple[int, ...]:
+        r"""The orders :math:`(n_1, \dots, n_p)` of the chains, read from where :math:`B` has its ones."""
+        ends = np.argmax(self.B, axis=0) + 1
+        return tuple(np.diff(np.concatenate([[0], ends])).tolist())
+
+    @property
+    def reference_orders(self) -> int | tuple[int, ...]:
+        """What ``Reference.flat(t, orders)`` takes: ``n`` for one output, else :attr:`flat_orders`."""
+        return self.n if self.p == 1 else self.flat_orders
+
     def _errors(self, e: ArrayLike, name: str = "e") -> FloatArray:
         e = np.asarray(e, dtype=np.float64)
         if e.ndim == 0 or e.shape[-1] != self.n:
@@ -133,8 +193,9 @@ class ClfDesign:
 
     @cached_property
     def PB(self) -> FloatArray:
-        r""":math:`P B` as an ``(n,)`` vector, so that :math:`w = e^\top P B` is ``e @ PB``."""
-        return _read_only(self.P @ self.B[:, 0])
+        r""":math:`P B` as an ``(n,)`` vector (``(n, p)`` for :math:`p > 1`), so that
+        :math:`w = e^\top P B` is ``e @ PB``."""
+        return _read_only(self.P @ self.B[:, 0] if self.p == 1 else self.P @ self.B)
 
     @cached_property
     def H(self) -> FloatArray:
@@ -143,11 +204,11 @@ class ClfDesign:
 
     @cached_property
     def _step_gains(self) -> FloatArray:
-        r"""``(2, n)`` rows :math:`K` and :math:`(P B)^\top`: one product gives :math:`K e` and :math:`w`."""
-        return _read_only(np.vstack([self.K[0], self.PB]))
+        r"""``(2 p, n)`` rows :math:`K` and :math:`(P B)^\top`: one product gives :math:`K e` and :math:`w`."""
+        return _read_only(np.vstack([self.K, self.PB.reshape(self.n, self.p).T]))
 
     def w(self, e: ArrayLike) -> FloatArray:
-        r""":math:`w = e^\top P B`, the sensitivity of :math:`\dot V / 2` to the flat input."""
+        r""":math:`w = B^\top P e`, the sensitivity of :math:`\dot V / 2` to the flat input."""
         return self._errors(e) @ self.PB
 
     def h(self, e: ArrayLike) -> FloatArray:
@@ -159,14 +220,20 @@ class ClfDesign:
         r"""The per-step :class:`ClfTerms` of one error, as Python floats: the controllers' path.
 
         Equal to :meth:`v_nominal`, :meth:`w` and :meth:`h` of a single error, with two BLAS
-        products and no validation: ``e`` must be a float64 array of shape ``(n,)``.
+        products and no validation: ``e`` must be a float64 array of shape ``(n,)`` (and
+        ``v_ref`` of shape ``(p,)`` for :math:`p > 1`; then ``v_nom`` and ``w`` are ``(p,)``).
         """
-        k_e, w = (self._step_gains @ e).tolist()
-        return ClfTerms._make((e, float(v_ref) - k_e, w, float(self.H.dot(e).dot(e))))
+        h = float(self.H.dot(e).dot(e))
+        if self.p == 1:
+            k_e, w = (self._step_gains @ e).tolist()
+            return ClfTerms._make((e, float(v_ref) - k_e, w, h))
+        k_e, w = np.split(self._step_gains @ e, 2)
+        return ClfTerms._make((e, np.asarray(v_ref, dtype=np.float64) - k_e, w, h))
 
     def v_nominal(self, e: ArrayLike, v_ref: ArrayLike) -> FloatArray:
-        r"""Nominal flat input :math:`v_{nom} = v_{ref} - K e` (paper eq. (6))."""
-        return np.asarray(v_ref, dtype=np.float64) - self._errors(e) @ self.K[0]
+        r"""Nominal flat input :math:`v_{nom} = v_{ref} - K e` (paper eq. (6)); ``(..., p)`` for :math:`p > 1`."""
+        gain = self.K[0] if self.p == 1 else self.K.T
+        return np.asarray(v_ref, dtype=np.float64) - self._errors(e) @ gain
 
     def decrease_holds(
         self, e: ArrayLike, e_dot: ArrayLike, tol: float = 0.0, rtol: float = 0.0
@@ -211,29 +278,46 @@ def _state_weight(Q: ArrayLike, n: int) -> FloatArray:
     return q
 
 
-def _input_weight(R: Any) -> FloatArray:
+def _input_weight(R: Any, p: int) -> FloatArray:
     r = np.asarray(R, dtype=np.float64)
-    if r.size != 1 or r.ndim > 2:
-        raise ValueError(f"R must be a positive scalar (one input), got shape {r.shape}")
-    if not np.isfinite(r.item()) or r.item() <= 0.0:
-        raise ValueError(f"R must be positive and finite, got {r.item()}")
-    return r.reshape(1, 1)
+    if p == 1:
+        if r.size != 1 or r.ndim > 2:
+            raise ValueError(f"R must be a positive scalar (one input), got shape {r.shape}")
+        if not np.isfinite(r.item()) or r.item() <= 0.0:
+            raise ValueError(f"R must be positive and finite, got {r.item()}")
+        return r.reshape(1, 1)
+    if r.ndim == 0 or r.shape == (p,):
+        r = np.diag(np.broadcast_to(r, (p,)))
+    if r.shape != (p, p):
+        raise ValueError(f"R must be a scalar, a length-{p} diagonal or ({p}, {p}), got {r.shape}")
+    if not np.all(np.isfinite(r)) or not np.allclose(r, r.T, rtol=1e-12, atol=0.0):
+        raise ValueError("R must be finite and symmetric")
+    if np.linalg.eigvalsh(r)[0] <= 0.0:
+        raise ValueError(
+            f"R must be positive definite, its eigenvalues are {np.linalg.eigvalsh(r)}"
+        )
+    return r
 
 
-def lqr_clf(n: int, Q: ArrayLike, R: float | ArrayLike) -> ClfDesign:
-    r"""Design the LQR gain and CLF of the order-``n`` integrator chain.
+def lqr_clf(n: int | Sequence[int], Q: ArrayLike, R: float | ArrayLike) -> ClfDesign:
+    r"""Design the LQR gain and CLF of the order-``n`` integrator chain (or chains).
 
     Args:
-        n: flat order (length of :math:`z`).
-        Q: ``(n, n)`` symmetric positive definite state weight, or its length-``n`` diagonal.
-        R: positive input weight (scalar or ``(1, 1)``).
+        n: flat order (length of :math:`z`), or the orders :math:`(n_1, \dots, n_p)` of
+            :math:`p` flat outputs (block-diagonal chains, module docstring); a length-1
+            sequence is the same design as its int.
+        Q: ``(n, n)`` symmetric positive definite state weight, or its length-``n`` diagonal
+            (:math:`n = \sum_i n_i`).
+        R: positive input weight (scalar or ``(1, 1)``); for :math:`p > 1` a scalar (the same
+            for every output), a length-``p`` diagonal or a ``(p, p)`` SPD matrix.
 
     Returns:
         The :class:`ClfDesign` with :math:`P` from :func:`scipy.linalg.solve_continuous_are`.
     """
-    a, b = integrator_chain(n)
-    q = _state_weight(Q, n)
-    r = _input_weight(R)
+    orders = _orders(n)
+    a, b = integrator_chain(orders)
+    q = _state_weight(Q, a.shape[0])
+    r = _input_weight(R, len(orders))
     p = scipy.linalg.solve_continuous_are(a, b, q, r)
     p = 0.5 * (p + p.T)
     k = np.linalg.solve(r, b.T @ p)

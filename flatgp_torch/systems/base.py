@@ -76,13 +76,41 @@ def check_last_dim(value: Any, size: int, name: str) -> None:
         raise ValueError(f"{name} must have shape (..., {size}), got {shape}")
 
 
-def check_input_bounds(bounds: Any) -> tuple[float, float] | None:
-    """Validate ``(u_min, u_max)`` with ``u_min < u_max`` (``None`` means unbounded)."""
+InputBounds = tuple[float, float] | tuple[tuple[float, float], ...] | None
+"""``(u_min, u_max)`` of one input, ``m`` such pairs of ``m`` inputs, or ``None`` (unbounded)."""
+
+
+def check_input_bounds(bounds: Any, num_inputs: int = 1) -> InputBounds:
+    """Validate ``(u_min, u_max)`` with ``u_min < u_max`` (``None`` means unbounded).
+
+    With ``num_inputs`` :math:`m > 1`, ``bounds`` is ``None`` or a sequence of ``m`` channels, each
+    ``(u_min, u_max)`` or ``None`` (that channel unbounded, returned as ``(-inf, inf)``).
+    """
     if bounds is None:
         return None
-    lower, upper = (float(b) for b in bounds)
+    if num_inputs == 1:
+        return _bound_pair(bounds, "input_bounds")
+    channels = list(bounds)
+    if len(channels) != num_inputs:
+        raise ValueError(
+            f"input_bounds must give one (u_min, u_max) pair or None per input "
+            f"({num_inputs} inputs), got {bounds!r}"
+        )
+    return tuple(
+        (-math.inf, math.inf) if channel is None else _bound_pair(channel, f"input_bounds[{j}]")
+        for j, channel in enumerate(channels)
+    )
+
+
+def _bound_pair(bounds: Any, name: str) -> tuple[float, float]:
+    try:
+        lower, upper = (float(b) for b in bounds)
+    except (TypeError, ValueError) as error:
+        raise ValueError(
+            f"{name} must be (u_min, u_max) with u_min < u_max, got {bounds!r}"
+        ) from error
     if math.isnan(lower) or math.isnan(upper) or not lower < upper:
-        raise ValueError(f"input_bounds must be (u_min, u_max) with u_min < u_max, got {bounds!r}")
+        raise ValueError(f"{name} must be (u_min, u_max) with u_min < u_max, got {bounds!r}")
     return lower, upper
 
 
@@ -158,8 +186,9 @@ class FlatSystem(abc.ABC):
 
     Args:
         params: physical parameters (an instance of ``Params``); default ``TRUE_PARAMS``.
-        input_bounds: ``(u_min, u_max)`` of the actuator, or ``None`` (unbounded); the
-            simulator saturates the input to these bounds.
+        input_bounds: ``(u_min, u_max)`` of the actuator, or ``None`` (unbounded); for
+            ``m > 1`` inputs one such pair (or ``None``) per input (:func:`check_input_bounds`).
+            The simulator saturates each input channel to its bounds.
     """
 
     name: ClassVar[str]
@@ -187,9 +216,7 @@ class FlatSystem(abc.ABC):
         """Position of each output :math:`y_i` in the flat state: the start of its chain."""
         return tuple(sum(self.flat_orders[:i]) for i in range(self.num_outputs))
 
-    def __init__(
-        self, params: Any = None, *, input_bounds: tuple[float, float] | None = None
-    ) -> None:
+    def __init__(self, params: Any = None, *, input_bounds: InputBounds = None) -> None:
         params = self.TRUE_PARAMS if params is None else params
         if not isinstance(params, self.Params):
             raise TypeError(
@@ -197,7 +224,7 @@ class FlatSystem(abc.ABC):
                 f"got {type(params).__name__}"
             )
         self.params = params
-        self.input_bounds = check_input_bounds(input_bounds)
+        self.input_bounds = check_input_bounds(input_bounds, self.num_inputs)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.params!r}, input_bounds={self.input_bounds!r})"
