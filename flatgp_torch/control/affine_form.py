@@ -96,6 +96,32 @@ class AffineForm(NamedTuple):
     def num_inputs(self) -> int:
         return int(np.shape(self.c)[-1]) - 1
 
+    def tracking_objective(self, v_des: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        r"""Coefficients :math:`(H, g)` of the expected tracking error of one state,
+        :math:`u^\top H u + g^\top u` + const, the multi-output objective (14).
+
+        With ``c (p, m + 1)``, ``Sigma (p, m + 1, m + 1)`` (or the ``(m + 1,)`` and
+        ``(m + 1, m + 1)`` of one output), :math:`\bar u = [1, u]` and the shifted means
+        :math:`\tilde c_i = c_i - v_{des,i} e_0`,
+
+        .. math::
+
+            J(u) = \sum_i \mathbb E\bigl[(\psi_i(z, u) - v_{des,i})^2\bigr]
+            = \sum_i (\tilde c_i^\top \bar u)^2 + \bar u^\top \Sigma_i \bar u
+            = \bar u^\top G \bar u, \qquad
+            G = \sum_i \tilde c_i \tilde c_i^\top + \tfrac12 (\Sigma_i + \Sigma_i^\top),
+
+        so :math:`H = G_{uu}` (``(m, m)``, PSD) and :math:`g = 2 G_{u0}` (``(m,)``). For
+        :math:`m = p = 1` these are :meth:`SingleInputForm.objective_14`'s :math:`(a, b)`.
+        """
+        c = np.asarray(self.c, dtype=np.float64)
+        width = c.shape[-1]
+        shifted = c.reshape(-1, width).copy()
+        shifted[:, 0] -= np.asarray(v_des, dtype=np.float64).reshape(-1)
+        sigma = np.asarray(self.Sigma, dtype=np.float64).reshape(-1, width, width)
+        gram = shifted.T @ shifted + 0.5 * (sigma + np.swapaxes(sigma, -1, -2)).sum(axis=0)
+        return gram[1:, 1:], 2.0 * gram[1:, 0]
+
     def single_input(self) -> SingleInputForm:
         r"""The five numbers of one state and one input as floats, :math:`\Sigma` symmetrised.
 

@@ -34,6 +34,12 @@ error, outer loop, posterior query, solve — excluding the reference evaluation
 ``slack`` (the filter's :math:`d`; 0 for the others), ``fallback``, ``v_des``, ``saturated``
 (the input lies on a bound), plus controller-specific entries.
 
+**Several inputs and flat outputs** (:math:`m > 1` or :math:`p > 1`, see
+:mod:`~flatgp_torch.control.controller_base`): ``nominal_lqr``, ``closed_form``,
+``constrained_qp`` and ``socp`` generalise with :math:`v_{des} = v_{nom} \in \mathbb R^p` per
+output and :math:`u \in \mathbb R^m`; ``v_des`` and ``saturated`` become arrays. The two robust
+LQRs are defined for one input and one output only and refuse other plants (ValueError).
+
 Example:
     >>> from flatgp_torch.control import lqr_clf, make_controller
     >>> clf = lqr_clf(3, Q=[20.0, 15.0, 5.0], R=0.1)
@@ -46,10 +52,17 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
+from flatgp_torch.control.box_qp import box_qp
+from flatgp_torch.control.chance_constraints import (
+    ChanceConstraint,
+    FlatStateChanceConstraints,
+    discretised_integrator_chains,
+)
 from flatgp_torch.control.clf import ClfDesign, ClfTerms
 from flatgp_torch.control.controller_base import (
     Controller,
@@ -60,14 +73,17 @@ from flatgp_torch.control.controller_base import (
     check_nominal,
     check_positive,
     check_posterior,
+    least_squares_input,
+    posterior_inputs,
     query_affine_form,
+    query_multi_output_form,
     theorem_1,
 )
 from flatgp_torch.control.filter_base import filter_settings
-from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
 from flatgp_torch.control.robust_inverse import InverseRobustLQR
+from flatgp_torch.control.robust_lqr import RobustLQR
 from flatgp_torch.control.settings import FilterMethod
-from flatgp_torch.systems.base import FlatSystem
+from flatgp_torch.systems.base import FlatSystem, InputBounds
 
 __all__ = [
     "CONTROLLERS",
@@ -85,19 +101,45 @@ __all__ = [
 class NominalLQR(Controller):
     r"""Feedback linearisation with the nominal model: :math:`u = \hat\psi^{-1}(z, v_{des})`.
 
-    The paper's ``nominal LQR`` (no learning; saturated under input bounds).
+    The paper's ``nominal LQR`` (no learning; saturated under input bounds). With :math:`m = p`
+    inputs and outputs it inverts the nominal decoupling matrix,
+
+    .. math::
+
+        u = \hat\beta(z)^{-1} \bigl(v_{des} - \hat\alpha(z)\bigr), \qquad
+        v_{des} = v_{ref} - K e \in \mathbb R^p,
+
+    (:meth:`~flatgp_torch.systems.base.FlatSystem.inverse`); a singular :math:`\hat\beta(z)` or
+    flat maps undefined at :math:`z` (e.g. zero thrust of the planar quadrotor) hold the
+    previous input, status ``singular_decoupling:hold``.
     """
 
     name: ClassVar[str] = "nominal_lqr"
+    multi_input: ClassVar[bool] = True
 
     def __init__(
-        self, nominal: FlatSystem, clf: ClfDesign, input_bounds: tuple[float, float] | None = None
+        self, nominal: FlatSystem, clf: ClfDesign, input_bounds: InputBounds = None
     ) -> None:
-        super().__init__(clf, input_bounds)
-        self.nominal = check_nominal(nominal)
+        nominal = check_nominal(nominal)
+        super().__init__(clf, input_bounds, nominal.num_inputs)
+        self.nominal = nominal
+        if self.vector and nominal.flat_orders != clf.flat_orders:
+            raise ValueError(
+                f"the nominal model has flat orders {nominal.flat_orders}, the CLF {clf.flat_orders}"
+            )
+        if self.vector and nominal.num_inputs != nominal.num_outputs:
+            raise ValueError(
+                f"nominal_lqr inverts the decoupling matrix: it needs m = p, the nominal model "
+                f"has m = {nominal.num_inputs} and p = {nominal.num_outputs}"
+            )
 
     def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
-        return Decision(float(self.nominal.inverse(z, terms.v_nom)), "ok")
+        if not self.vector:
+            return Decision(float(self.nominal.inverse(z, terms.v_nom)), "ok")
+        try:
+            return Decision(self.nominal.inverse(z, terms.v_nom), "ok")
+        except (np.linalg.LinAlgError, ZeroDivisionError):  # beta(z) singular, or the flat maps
+            return Decision(math.nan, "singular_decoupling")
 
 
 class ClosedForm(Controller):
@@ -110,17 +152,30 @@ class ClosedForm(Controller):
 
     clipped to the input bounds when they are set. With one input the clipped closed form *is*
     the bound-constrained minimiser of (14), so it equals :class:`ConstrainedQP`.
+
+    With :math:`m > 1` inputs or :math:`p > 1` outputs: the unconstrained minimiser of
+    :math:`\sum_i (c_i \cdot [1, u] - v_{des,i})^2 + \sum_i [1, u]^\top \Sigma_i [1, u]`, an
+    ``m x m`` linear solve (:func:`~flatgp_torch.control.controller_base.least_squares_input`),
+    clipped channel by channel (no longer the box-constrained minimiser: that is
+    :class:`ConstrainedQP`).
     """
 
     name: ClassVar[str] = "closed_form"
+    multi_input: ClassVar[bool] = True
 
     def __init__(
-        self, posterior: Posterior, clf: ClfDesign, input_bounds: tuple[float, float] | None = None
+        self, posterior: Posterior, clf: ClfDesign, input_bounds: InputBounds = None
     ) -> None:
-        super().__init__(clf, input_bounds)
-        self.posterior = check_posterior(posterior)
+        posterior = check_posterior(posterior)
+        super().__init__(clf, input_bounds, posterior_inputs(posterior, clf))
+        self.posterior = posterior
 
     def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        if self.vector:
+            form = query_multi_output_form(self.posterior, z, self.clf.p, self.num_inputs)
+            if form is None:
+                return Decision(math.nan, "nonfinite_posterior")
+            return least_squares_input(form, terms.v_nom)
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
@@ -136,26 +191,61 @@ class ConstrainedQP(Controller):
     ``method="clarabel"`` solves a cvxpy problem built once with parameters
     (DPP, :math:`a` declared nonnegative) by Clarabel. A Clarabel failure falls back to the exact
     solution, flagged. ``input_bounds=None`` leaves the problem unconstrained (Theorem 1).
+
+    With :math:`m > 1` inputs or :math:`p > 1` outputs the objective is
+    :math:`u^\top H u + g^\top u` of
+    :meth:`~flatgp_torch.control.affine_form.AffineForm.tracking_objective` on the box:
+    ``method="exact"`` solves it exactly by enumerating the active sets
+    (:func:`~flatgp_torch.control.box_qp.box_qp`); ``method="clarabel"`` solves it with the
+    multi-input filter's cvxpy + Clarabel problem
+    (:class:`~flatgp_torch.control.multi_input_filter.MultiInputFilter`) whose CLF row is
+    switched off (:math:`w = 0`, :math:`h = 1`: the row reads :math:`-1 \le d`, the slack stays
+    0), so the two methods solve the same QP; its fallbacks are flagged.
     """
 
     name: ClassVar[str] = "constrained_qp"
+    multi_input: ClassVar[bool] = True
 
     def __init__(
         self,
         posterior: Posterior,
         clf: ClfDesign,
-        input_bounds: tuple[float, float] | None,
+        input_bounds: InputBounds,
         method: FilterMethod | None = None,
     ) -> None:
-        super().__init__(clf, input_bounds)
-        self.posterior = check_posterior(posterior)
+        posterior = check_posterior(posterior)
+        super().__init__(clf, input_bounds, posterior_inputs(posterior, clf))
+        self.posterior = posterior
         self.method = check_method(method)
-        if self.method == "clarabel":
+        if self.vector and self.method == "clarabel":
+            from flatgp_torch.control.multi_input_filter import MultiInputFilter
+
+            self._qp = MultiInputFilter(
+                clf.p, self.num_inputs, u_min=self.u_min, u_max=self.u_max, method="clarabel"
+            )
+        elif self.method == "clarabel":
             from flatgp_torch.control.clarabel import BoundedQuadratic
 
             self._qp = BoundedQuadratic(self.u_min, self.u_max)
 
+    def _decide_vector(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        form = query_multi_output_form(self.posterior, z, self.clf.p, self.num_inputs)
+        if form is None:
+            return Decision(math.nan, "nonfinite_posterior")
+        hessian, gradient = form.tracking_objective(terms.v_nom)
+        if not np.trace(hessian) > 0.0:
+            return Decision(math.nan, "no_input_effect")
+        if self.method == "exact":
+            return Decision(box_qp(hessian, gradient, self.u_min, self.u_max), "optimal")
+        off = np.zeros(self.clf.p)
+        solution = self._qp.solve(
+            form.c, form.Sigma, v_des=terms.v_nom, v_nom=terms.v_nom, w=off, h=1.0
+        )
+        return Decision(solution.u, solution.status, fallback=solution.fallback)
+
     def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        if self.vector:
+            return self._decide_vector(z, terms)
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
@@ -184,126 +274,84 @@ class SocpController(Controller):
     Clarabel, ``method="clarabel"``), which validate ``beta_half`` :math:`\ge 0` (0 is the
     certainty-equivalent filter) and ``rho`` :math:`> 0`. The slack :math:`d` is reported as
     ``slack``.
+
+    With :math:`m > 1` inputs or :math:`p > 1` outputs, or with ``state_constraints``, the
+    filter is the multi-input one of DESIGN §5 with :math:`v_{des} = v_{nom} \in \mathbb R^p`,
+    :math:`w = B^\top P e` and the flat-state chance constraints
+    (:class:`~flatgp_torch.control.multi_input_filter.MultiInputFilter`): ``method="exact"`` maps
+    to its ``"direct"`` fast path (the exact free-minimiser shortcut, else Clarabel's own API on
+    a persistent problem), ``method="clarabel"`` to its cvxpy + Clarabel reference. Each entry
+    of ``state_constraints`` is a :class:`~flatgp_torch.control.chance_constraints.ChanceConstraint`
+    or its mapping (``a``, ``b``, ``epsilon``, optional ``slack_weight``) on the flat state one
+    control step ahead, :math:`z^+ = A_d z + B_d v` over ``control_dt`` (then required); the
+    diagnostics add ``chance_slacks``, the ``(J,)`` slacks :math:`s_j` the returned input needs
+    (0: the constraint holds with its probability under the GP).
     """
 
     name: ClassVar[str] = "socp"
+    multi_input: ClassVar[bool] = True
 
     def __init__(
         self,
         posterior: Posterior,
         clf: ClfDesign,
-        input_bounds: tuple[float, float] | None = None,
+        input_bounds: InputBounds = None,
         beta_half: float | None = None,
         rho: float | None = None,
         method: FilterMethod | None = None,
+        state_constraints: Sequence[ChanceConstraint | Mapping[str, Any]] | None = None,
+        control_dt: float | None = None,
     ) -> None:
-        super().__init__(clf, input_bounds)
-        self.posterior = check_posterior(posterior)
+        posterior = check_posterior(posterior)
+        super().__init__(clf, input_bounds, posterior_inputs(posterior, clf))
+        self.posterior = posterior
         self.method = check_method(method)
-        settings = filter_settings(
-            u_min=self.u_min, u_max=self.u_max, beta_half=beta_half, rho=rho, method=self.method
-        )
-        if self.method == "clarabel":
-            from flatgp_torch.control.clarabel import SocpFilter as solver
+        self.chance = _chance_constraints(state_constraints, clf, control_dt)
+        self._multi = self.vector or self.chance is not None
+        if self._multi:
+            from flatgp_torch.control.multi_input_filter import MultiInputFilter
+
+            settings = filter_settings(beta_half=beta_half, rho=rho, method=self.method)
+            self._filter = MultiInputFilter(
+                clf.p, self.num_inputs, u_min=self.u_min, u_max=self.u_max,
+                beta_half=settings.beta_half, rho=settings.rho, chance=self.chance,
+                method="direct" if self.method == "exact" else "clarabel",
+            )  # fmt: skip
         else:
-            from flatgp_torch.control.exact_filter import ExactFilter as solver
-        self._filter = solver(settings)
+            settings = filter_settings(
+                u_min=self.u_min, u_max=self.u_max, beta_half=beta_half, rho=rho, method=self.method
+            )
+            if self.method == "clarabel":
+                from flatgp_torch.control.clarabel import SocpFilter as solver
+            else:
+                from flatgp_torch.control.exact_filter import ExactFilter as solver
+            self._filter = solver(settings)
         self.settings = settings
         self.beta_half, self.rho = settings.beta_half, settings.rho
 
+    def _decide_multi(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        form = query_multi_output_form(self.posterior, z, self.clf.p, self.num_inputs)
+        if form is None:
+            return Decision(math.nan, "nonfinite_posterior")
+        solution = self._filter.solve(
+            form.c, form.Sigma, v_des=terms.v_nom, v_nom=terms.v_nom, w=terms.w, h=terms.h,
+            z=None if self.chance is None else z,
+        )  # fmt: skip
+        u = solution.u if self.vector else float(solution.u[0])
+        extras: Diagnostics | None = None
+        if self.chance is not None:
+            extras = {"chance_slacks": solution.chance_slacks}
+        return Decision(u, solution.status, solution.d, solution.fallback, extras)
+
     def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
+        if self._multi:
+            return self._decide_multi(z, terms)
         form = query_affine_form(self.posterior, z)
         if form is None:
             return Decision(math.nan, "nonfinite_posterior")
         v_nom = terms.v_nom
         solution = self._filter.solve_form(form, v_des=v_nom, v_nom=v_nom, w=terms.w, h=terms.h)
         return Decision(solution.u, solution.status, solution.d, solution.fallback)
-
-
-class RobustLQR(Controller):
-    r"""This project's variant of the robust LQR of Greeff & Schoellig (IEEE L-CSS 2021): on the
-    forward control-affine posterior instead of [5]'s inverse GP (that one is
-    :class:`~flatgp_torch.control.robust_inverse.InverseRobustLQR`, ``robust_lqr``),
-
-    .. math::
-
-        v = v_{des} + \mu + v_{rob}, \qquad u = \hat\psi^{-1}(z, v), \qquad
-        v_{rob} = -c\, \varsigma(w), \qquad
-        \mu = \hat\psi(z, \bar u) - v_{des}, \quad \bar u = \frac{v_{des} - \gamma_1}{\gamma_2},
-
-    where :math:`\mu` corrects the commanded flat input so that the posterior-mean flat input
-    equals :math:`v_{des}`, and :math:`c` is recomputed at every step as the probability-
-    :math:`\sqrt{1-\delta}` bound on the remaining flat-input error of
-    :func:`~flatgp_torch.control.robust.flat_input_error_bound` (formula in
-    :mod:`flatgp_torch.control.robust`). :math:`\varsigma(w) = \mathrm{sign}(w)` as in the
-    authors' implementation; ``boundary_layer`` :math:`\varepsilon > 0` replaces it by
-    :math:`\mathrm{clip}(w / \varepsilon, -1, 1)` to avoid chattering. The input is saturated
-    under bounds. Diagnostics add ``bound`` (:math:`c`), ``bound_coverage``, ``v_rob`` and
-    ``mu``; a bound that does not reach the probability within ``max_bound`` is used at
-    ``max_bound`` and flagged as a fallback.
-    """
-
-    name: ClassVar[str] = "robust_lqr_exact"
-
-    def __init__(
-        self,
-        posterior: Posterior,
-        nominal: FlatSystem,
-        clf: ClfDesign,
-        input_bounds: tuple[float, float] | None = None,
-        delta: float = 0.05,
-        max_bound: float = 100.0,
-        boundary_layer: float = 0.0,
-    ) -> None:
-        super().__init__(clf, input_bounds)
-        self.posterior = check_posterior(posterior)
-        self.nominal = check_nominal(nominal)
-        if not 0.0 < delta < 1.0:
-            raise ValueError(f"delta must lie in (0, 1), got {delta!r}")
-        self.delta = float(delta)
-        self.probability = math.sqrt(1.0 - self.delta)
-        self.max_bound = check_positive("max_bound", max_bound)
-        if not (math.isfinite(boundary_layer) and boundary_layer >= 0.0):
-            raise ValueError(f"boundary_layer must be finite and >= 0, got {boundary_layer!r}")
-        self.boundary_layer = float(boundary_layer)
-
-    def _direction(self, w: float) -> float:
-        if self.boundary_layer > 0.0:
-            return min(max(w / self.boundary_layer, -1.0), 1.0)
-        return float(np.sign(w))
-
-    def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
-        v_des = terms.v_nom
-        form = query_affine_form(self.posterior, z)
-        if form is None:
-            return Decision(math.nan, "nonfinite_posterior")
-        alpha_hat, beta_hat = self.nominal.alpha_beta_of_floats(z.tolist())
-        gain = form.c1
-        if not (gain != 0.0 and math.isfinite(alpha_hat) and beta_hat != 0.0):
-            return Decision(math.nan, "degenerate_gain")
-        u_mean = (v_des - form.c0) / gain
-        if not math.isfinite(u_mean):
-            return Decision(math.nan, "degenerate_gain")
-        mu = alpha_hat + beta_hat * u_mean - v_des
-        prediction = FlatInputPrediction.from_affine_form(
-            form, u=u_mean, nominal_beta=beta_hat, v_target=v_des
-        )
-        direction = self._direction(terms.w)
-        bound = flat_input_error_bound(
-            prediction, direction=direction, probability=self.probability, max_bound=self.max_bound
-        )
-        v_rob = -bound.value * direction
-        v = v_des + mu + v_rob
-        extras: Diagnostics = {
-            "bound": bound.value,
-            "bound_coverage": bound.coverage,
-            "v_rob": v_rob,
-            "mu": mu,
-        }
-        status = "ok" if bound.attained else "bound_not_attained"
-        return Decision(
-            float(self.nominal.inverse(z, v)), status, fallback=not bound.attained, extras=extras
-        )
 
 
 CONTROLLERS: dict[str, type[Controller]] = {
@@ -321,13 +369,33 @@ CONTROLLERS: dict[str, type[Controller]] = {
 _COMPONENTS = ("posterior", "nominal", "clf", "input_bounds")
 
 
+def _chance_constraints(
+    specs: Sequence[ChanceConstraint | Mapping[str, Any]] | None,
+    clf: ClfDesign,
+    control_dt: float | None,
+) -> FlatStateChanceConstraints | None:
+    """The flat-state chance constraints of ``specs`` one ``control_dt`` ahead (None if none)."""
+    if not specs:
+        return None
+    if control_dt is None:
+        raise ValueError("state_constraints need control_dt (the step the constraints look ahead)")
+    constraints = tuple(
+        spec if isinstance(spec, ChanceConstraint) else ChanceConstraint.from_mapping(spec)
+        for spec in specs
+    )
+    a_d, b_d = discretised_integrator_chains(
+        clf.flat_orders, check_positive("control_dt", control_dt)
+    )
+    return FlatStateChanceConstraints(a_d, b_d, constraints)
+
+
 def make_controller(
     name: str,
     *,
     clf: ClfDesign,
     nominal: FlatSystem | None,
     posterior: Posterior | None,
-    input_bounds: tuple[float, float] | None = None,
+    input_bounds: InputBounds = None,
     **params: Any,
 ) -> Controller:
     """Build the controller registered as ``name`` (see :data:`CONTROLLERS`).
@@ -339,6 +407,7 @@ def make_controller(
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; valid: {sorted(CONTROLLERS)}")
     cls = CONTROLLERS[name]
+    cls.check_dimensions(1 if nominal is None else nominal.num_inputs, clf.p)
     signature = inspect.signature(cls.__init__)
     tunable = [p for p in signature.parameters if p not in ("self", *_COMPONENTS)]
     unknown = sorted(set(params) - set(tunable))
