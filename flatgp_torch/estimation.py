@@ -38,17 +38,46 @@ nearly the true ones.
 The state's :math:`v` is always :math:`v(t_k^-)`, the flat input under the input applied over
 the step that ended at :math:`t_k` -- what :func:`flatgp_torch.simulation.simulate` measures;
 the first input after :meth:`FlatStateEKF.reset` causes no jump.
+
+**Several flat outputs.** With orders :math:`(n_1, \dots, n_p)` the filter state is
+:math:`s = [z, v]` with the stacked chains :math:`z = [y_1, \dots, y_1^{(n_1 - 1)}, \dots, y_p,
+\dots, y_p^{(n_p - 1)}]` (length :math:`n = \sum_i n_i`) followed by
+:math:`v = (y_1^{(n_1)}, \dots, y_p^{(n_p)})`. Each output is its own integrator chain of order
+:math:`n_i + 1`, :math:`c_i = [y_i, \dots, y_i^{(n_i - 1)}, v_i]`, driven by independent white
+noise of density :math:`q_i`; in the chain order :math:`c = [c_1, \dots, c_p] = \Pi s` the
+one-step model is block diagonal,
+
+.. math::
+
+    F_c = \operatorname{blkdiag}(F_{n_1}, \dots, F_{n_p}), \qquad
+    Q_c = \operatorname{blkdiag}(Q_{n_1}(q_1), \dots, Q_{n_p}(q_p)), \qquad
+    F = \Pi^\top F_c \Pi, \quad Q = \Pi^\top Q_c \Pi,
+
+with the single-chain :func:`transition_matrix` and :func:`process_noise_covariance`, and the
+nominal input's jumps enter every :math:`v_i` as above, :math:`s_{k+1|k} = F (s_{k|k} +
+E (\nu_k - \nu_{k-1}))`, :math:`E` the columns of the identity at the :math:`v` entries. For
+one output (an int order or a 1-tuple) :math:`\Pi = I` and everything is the scalar filter.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
+
+from flatgp_torch.flat_chains import (
+    block_model,
+    chain_permutation,
+    check_orders,
+    check_positive,
+    process_noise_covariance,
+    transition_matrix,
+)
 
 if TYPE_CHECKING:
     from flatgp_torch.sensors import Sensor
@@ -58,6 +87,7 @@ __all__ = [
     "FilterResult",
     "FlatEstimate",
     "FlatStateEKF",
+    "chain_permutation",
     "process_noise_covariance",
     "rts_smooth",
     "transition_matrix",
@@ -66,78 +96,28 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
-def _check_positive(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return value
-
-
-def _check_order(n: int) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n (flat order) must be an integer >= 1, got {n!r}")
-    return int(n)
-
-
-def transition_matrix(n: int, dt: float) -> FloatArray:
-    r"""Exact transition matrix of the integrator chain of order ``n + 1`` over ``dt``.
-
-    .. math::
-
-        F = e^{A \Delta t}, \qquad F_{ij} = \frac{\Delta t^{\,j-i}}{(j-i)!} \ (j \ge i),
-        \quad 0 \text{ otherwise}.
-
-    Returns an ``(n + 1, n + 1)`` upper-triangular array.
-    """
-    dim = _check_order(n) + 1
-    dt = _check_positive("dt", dt)
-    lag = np.arange(dim)[None, :] - np.arange(dim)[:, None]  # lag[i, j] = j - i
-    entries = np.array(
-        [dt**p / math.factorial(p) if p >= 0 else 0.0 for p in lag.ravel()], dtype=np.float64
-    )
-    return entries.reshape(dim, dim)
-
-
-def process_noise_covariance(n: int, dt: float, spectral_density: float) -> FloatArray:
-    r"""Exact discretisation of white noise of density :math:`q` on the last derivative.
-
-    .. math::
-
-        Q = q \int_0^{\Delta t} e^{A\tau} e_n e_n^\top e^{A^\top \tau}\, d\tau, \qquad
-        Q_{ij} = q\, \frac{\Delta t^{\,p_i + p_j + 1}}{(p_i + p_j + 1)\, p_i!\, p_j!},
-        \quad p_i = n - i,
-
-    the general form of filterpy's ``Q_continuous_white_noise`` (which stops at 4 states).
-    """
-    dim = _check_order(n) + 1
-    dt = _check_positive("dt", dt)
-    q = _check_positive("spectral_density", spectral_density)
-    powers = n - np.arange(dim)
-    total = np.add.outer(powers, powers) + 1
-    factorials = np.array([math.factorial(p) for p in powers], dtype=np.float64)
-    return q * dt**total / (total * np.outer(factorials, factorials))
-
-
 @dataclass(frozen=True)
 class FlatEstimate:
-    """Means ``s`` (T, n + 1) and covariances ``P`` (T, n + 1, n + 1) of the flat state."""
+    """Means ``s`` (T, n + p) and covariances ``P`` (T, n + p, n + p) of the flat state and input
+    (``p = num_outputs``, 1 by default)."""
 
     s: FloatArray
     P: FloatArray
+    num_outputs: int = field(default=1, kw_only=True)
 
     @property
     def z(self) -> FloatArray:
         """Flat state estimates, (T, n)."""
-        return self.s[:, :-1]
+        return self.s[:, : -self.num_outputs]
 
     @property
     def v(self) -> FloatArray:
-        """Flat input estimates, (T,)."""
-        return self.s[:, -1]
+        """Flat input estimates, (T,) for one output, (T, p) for several."""
+        return self.s[:, -1] if self.num_outputs == 1 else self.s[:, -self.num_outputs :]
 
     @property
     def std(self) -> FloatArray:
-        """Marginal standard deviations, (T, n + 1)."""
+        """Marginal standard deviations, (T, n + p)."""
         return np.sqrt(np.diagonal(self.P, axis1=1, axis2=2))
 
 
@@ -158,7 +138,7 @@ class FilterResult(FlatEstimate):
 
 
 class FlatStateEKF:
-    r"""EKF over :math:`s = [z, v]` on an integrator chain, with any (nonlinear) sensor.
+    r"""EKF over :math:`s = [z, v]` on integrator chains, with any (nonlinear) sensor.
 
     Built on :class:`filterpy.kalman.ExtendedKalmanFilter` (composition); see the module
     docstring for the process model and how the nominal input ``v_input`` enters. The update
@@ -166,13 +146,15 @@ class FlatStateEKF:
     measurement are left out, an all-NaN (dropped) sample skips the update.
 
     Args:
-        n: flat order (length of :math:`z`); the filter state has ``n + 1`` entries.
+        n: flat order (length of :math:`z`); the filter state has ``n + 1`` entries. Or the
+            orders :math:`(n_1, \dots, n_p)` of ``p`` flat outputs: ``n + p`` entries
+            (module docstring); :attr:`n` is then :math:`\sum_i n_i`.
         dt: time between two predictions (the control/sampling period) [s].
         sensor: measurement model with ``dim`` (k), ``h(s) -> (k,)``,
-            ``jacobian(s) -> (k, n + 1)`` and ``noise_std`` (k,), all > 0;
+            ``jacobian(s) -> (k, n + p)`` and ``noise_std`` (k,), all > 0;
             :math:`R = \operatorname{diag}(\sigma^2)`.
         process_noise: spectral density :math:`q` of the white noise on :math:`\dot v` (on
-            :math:`\dot r` with a nominal input).
+            :math:`\dot r` with a nominal input); one value for every output or one per output.
         s0: initial mean (default zeros).
         P0: initial covariance (default identity), also the default of :meth:`reset`.
 
@@ -188,44 +170,59 @@ class FlatStateEKF:
 
     def __init__(
         self,
-        n: int,
+        n: int | Sequence[int],
         dt: float,
         sensor: Sensor,
         *,
-        process_noise: float,
+        process_noise: float | Sequence[float],
         s0: ArrayLike | None = None,
         P0: ArrayLike | None = None,
     ) -> None:
-        self.n = _check_order(n)
-        self.dt = _check_positive("dt", dt)
-        self.process_noise = _check_positive("process_noise", process_noise)
+        self.flat_orders = check_orders(n)
+        self.num_outputs = len(self.flat_orders)
+        self.n = sum(self.flat_orders)
+        self.dt = check_positive("dt", dt)
+        if isinstance(process_noise, Sequence):
+            if len(process_noise) != self.num_outputs:
+                raise ValueError(
+                    f"process_noise must be one value or {self.num_outputs} (one per output), "
+                    f"got {process_noise!r}"
+                )
+            densities = [check_positive("process_noise", q) for q in process_noise]
+            self.process_noise: float | tuple[float, ...] = tuple(densities)
+        else:
+            self.process_noise = check_positive("process_noise", process_noise)
+            densities = [self.process_noise] * self.num_outputs
         self.sensor = sensor
         noise_std = np.asarray(sensor.noise_std, dtype=np.float64).reshape(-1)
         if noise_std.shape != (sensor.dim,) or not np.all(np.isfinite(noise_std) & (noise_std > 0)):
             raise ValueError(
                 f"sensor.noise_std must be {sensor.dim} positive finite values, got {noise_std!r}"
             )
-        self.dim = self.n + 1
+        self.dim = self.n + self.num_outputs
         self._kf = ExtendedKalmanFilter(dim_x=self.dim, dim_z=sensor.dim)
-        self._kf.F = transition_matrix(self.n, self.dt)
-        self._kf.Q = process_noise_covariance(self.n, self.dt, self.process_noise)
-        # A jump of v at the start of the step, propagated: B = F e_n (last column of F).
-        self._kf.B = self._kf.F[:, -1:].copy()
+        if self.num_outputs == 1:
+            self._kf.F = transition_matrix(self.n, self.dt)
+            self._kf.Q = process_noise_covariance(self.n, self.dt, densities[0])
+        else:
+            self._kf.F, self._kf.Q = block_model(self.flat_orders, self.dt, np.array(densities))
+        # A jump of v at the start of the step, propagated: B = F E (the columns of F at v).
+        self._kf.B = self._kf.F[:, self.n :].copy()
         self._kf.R = np.diag(noise_std**2)
         self.skipped_updates = 0
-        self._last_v_input: float | None = None
+        self._last_v_input: float | FloatArray | None = None
         self._P0 = np.eye(self.dim)
         self.reset(np.zeros(self.dim) if s0 is None else s0, P0)
         self._P0 = self.P
 
     @property
     def F(self) -> FloatArray:
-        """Transition matrix of one step, (n + 1, n + 1) (a copy)."""
+        """Transition matrix of one step, (n + p, n + p) (a copy)."""
         return self._kf.F.copy()
 
     @property
     def Q(self) -> FloatArray:
-        """Process noise covariance of one step, (n + 1, n + 1) (a copy)."""
+        """Process noise covariance of one step, (n + p, n + p) (a copy)."""
         return self._kf.Q.copy()
 
     @property
@@ -235,26 +232,28 @@ class FlatStateEKF:
 
     @property
     def s(self) -> FloatArray:
-        """Current mean of :math:`[z, v]`, (n + 1,) (a copy)."""
+        """Current mean of :math:`[z, v]`, (n + p,) (a copy)."""
         return self._kf.x[:, 0].copy()
 
     @property
     def z(self) -> FloatArray:
         """Current mean of the flat state, (n,)."""
-        return self._kf.x[:-1, 0].copy()
+        return self._kf.x[: self.n, 0].copy()
 
     @property
-    def v(self) -> float:
-        """Current mean of the flat input."""
-        return float(self._kf.x[-1, 0])
+    def v(self) -> float | FloatArray:
+        """Current mean of the flat input: a float for one output, (p,) for several."""
+        if self.num_outputs == 1:
+            return float(self._kf.x[-1, 0])
+        return self._kf.x[self.n :, 0].copy()
 
     @property
     def P(self) -> FloatArray:
-        """Current covariance, (n + 1, n + 1) (a copy)."""
+        """Current covariance, (n + p, n + p) (a copy)."""
         return self._kf.P.copy()
 
     def reset(self, s0: ArrayLike, P0: ArrayLike | None = None) -> None:
-        """Restart from mean ``s0`` (n + 1,) and covariance ``P0`` (default: the constructor's).
+        """Restart from mean ``s0`` (n + p,) and covariance ``P0`` (default: the constructor's).
 
         Also forgets the last nominal input and zeroes ``skipped_updates``.
         """
@@ -273,12 +272,16 @@ class FlatStateEKF:
         self._last_v_input = None
         self.skipped_updates = 0
 
-    def predict(self, v_input: float | None = None) -> None:
-        r"""Propagate over ``dt``: :math:`s \leftarrow F(s + e_n \Delta\nu)`, :math:`P \leftarrow FPF^\top + Q`.
+    def predict(self, v_input: float | ArrayLike | None = None) -> None:
+        r"""Propagate over ``dt``: :math:`s \leftarrow F(s + E \Delta\nu)`, :math:`P \leftarrow FPF^\top + Q`.
 
-        ``v_input`` is the nominal model's flat input :math:`\nu_k` over the coming step;
-        :math:`\Delta\nu = \nu_k - \nu_{k-1}` (0 for the first input or ``None``).
+        ``v_input`` is the nominal model's flat input :math:`\nu_k` over the coming step (a
+        float, or ``(p,)`` for several outputs); :math:`\Delta\nu = \nu_k - \nu_{k-1}` (0 for
+        the first input or ``None``).
         """
+        if self.num_outputs > 1:
+            self._predict_vector(v_input)
+            return
         jump = 0.0
         if v_input is not None:
             nu = float(v_input)
@@ -288,6 +291,23 @@ class FlatStateEKF:
                 jump = nu - self._last_v_input
             self._last_v_input = nu
         # filterpy's predict is the linear x = F x + B u, exact for the integrator chain.
+        self._kf.predict(u=jump)
+        self._kf.P = 0.5 * (self._kf.P + self._kf.P.T)
+        self._kf.P_prior = self._kf.P.copy()
+        assert self._kf.x.shape == (self.dim, 1)
+
+    def _predict_vector(self, v_input: ArrayLike | None) -> None:
+        """:meth:`predict` for ``p > 1`` outputs: the jump is a ``(p, 1)`` column."""
+        jump = np.zeros((self.num_outputs, 1))
+        if v_input is not None:
+            nu = np.array(v_input, dtype=np.float64).reshape(-1)
+            if nu.shape != (self.num_outputs,) or not np.all(np.isfinite(nu)):
+                raise ValueError(
+                    f"v_input must be {self.num_outputs} finite values, got {v_input!r}"
+                )
+            if self._last_v_input is not None:
+                jump[:, 0] = nu - self._last_v_input
+            self._last_v_input = nu
         self._kf.predict(u=jump)
         self._kf.P = 0.5 * (self._kf.P + self._kf.P.T)
         self._kf.P_prior = self._kf.P.copy()
@@ -349,7 +369,8 @@ class FlatStateEKF:
         :math:`[t_k, t_{k+1})` (see the module docstring) is either given, ``v_inputs`` (T,)
         (the last entry is not used), or computed from the filter's own estimate as
         :math:`\nu_k = \hat\psi(\hat z_{k|k}, u_k)` of ``process_model`` with the applied
-        ``inputs`` (T,) -- what :func:`~flatgp_torch.simulation.simulate` does online.
+        ``inputs`` (T,) -- what :func:`~flatgp_torch.simulation.simulate` does online. With
+        ``p > 1`` outputs ``v_inputs`` is (T, p); with ``m > 1`` inputs ``inputs`` is (T, m).
         """
         ys = np.asarray(measurements, dtype=np.float64)
         if ys.ndim != 2 or ys.shape[1] != self.sensor.dim or ys.shape[0] < 1:
@@ -362,20 +383,24 @@ class FlatStateEKF:
         nus = None
         if v_inputs is not None:
             nus = np.asarray(v_inputs, dtype=np.float64)
-            if nus.shape != (steps,):
-                raise ValueError(f"v_inputs must have shape ({steps},), got {nus.shape}")
+            expected = (steps,) if self.num_outputs == 1 else (steps, self.num_outputs)
+            if nus.shape != expected:
+                raise ValueError(f"v_inputs must have shape {expected}, got {nus.shape}")
         us = None
         if inputs is not None:
             us = np.asarray(inputs, dtype=np.float64)
-            if us.shape != (steps,):
-                raise ValueError(f"inputs must have shape ({steps},), got {us.shape}")
+            m = getattr(process_model, "num_inputs", 1)
+            expected = (steps,) if m == 1 else (steps, m)
+            if us.shape != expected:
+                raise ValueError(f"inputs must have shape {expected}, got {us.shape}")
         s = np.empty((steps, self.dim))
         P = np.empty((steps, self.dim, self.dim))
         s_pred, P_pred = np.empty_like(s), np.empty_like(P)
         F = np.broadcast_to(self.F, (steps, self.dim, self.dim)).copy()
         F[0] = np.eye(self.dim)
         updated = np.empty(steps, dtype=bool)
-        nu = None
+        nu: float | FloatArray | None = None
+        scalar = self.num_outputs == 1
         for k in range(steps):
             if k > 0:
                 self.predict(nu)
@@ -383,10 +408,14 @@ class FlatStateEKF:
             updated[k] = self.update(ys[k])
             s[k], P[k] = self.s, self.P
             if nus is not None:
-                nu = float(nus[k])
+                nu = float(nus[k]) if scalar else nus[k]
             elif process_model is not None:
-                nu = float(process_model.flat_input(self.z, us[k]))
-        return FilterResult(s=s, P=P, s_pred=s_pred, P_pred=P_pred, F=F, updated=updated)
+                flat_input = process_model.flat_input(self.z, us[k])
+                nu = float(flat_input) if scalar else np.asarray(flat_input, dtype=np.float64)
+        return FilterResult(
+            s=s, P=P, s_pred=s_pred, P_pred=P_pred, F=F, updated=updated,
+            num_outputs=self.num_outputs,
+        )  # fmt: skip
 
 
 def rts_smooth(result: FilterResult) -> FlatEstimate:
@@ -408,4 +437,4 @@ def rts_smooth(result: FilterResult) -> FlatEstimate:
         s[k] = result.s[k] + gain @ (s[k + 1] - result.s_pred[k + 1])
         cov = result.P[k] + gain @ (P[k + 1] - result.P_pred[k + 1]) @ gain.T
         P[k] = 0.5 * (cov + cov.T)
-    return FlatEstimate(s=s, P=P)
+    return FlatEstimate(s=s, P=P, num_outputs=result.num_outputs)

@@ -1,4 +1,5 @@
-r"""Measurement models on the augmented flat state :math:`s = [z, v]` (:math:`n + 1` entries).
+r"""Measurement models on the augmented flat state :math:`s = [z, v]` (:math:`n + 1` entries;
+:math:`n + p` for :math:`p` flat outputs, the stacked chains :math:`z` then :math:`v \in \mathbb R^p`).
 
 A sensor returns :math:`y = h(s) + \varepsilon`, :math:`\varepsilon \sim \mathcal N(0,
 \operatorname{diag}(\sigma^2))`; with probability ``dropout`` a whole sample is lost and
@@ -61,7 +62,7 @@ class Sensor(abc.ABC):
 
     @abc.abstractmethod
     def jacobian(self, s: ArrayLike) -> FloatArray:
-        r""":math:`\partial h / \partial s`, ``(..., k, n + 1)``."""
+        r""":math:`\partial h / \partial s`, ``(..., k, n + p)``."""
 
     def measure(self, s_true: ArrayLike, rng: np.random.Generator) -> FloatArray:
         """``h(s_true)`` plus Gaussian noise; NaN for a dropped sample.
@@ -87,37 +88,49 @@ class FlatStateSensor(Sensor):
     r"""Direct, linear measurement of selected entries of :math:`s = [z, v]`: :math:`h(s) = s_I`.
 
     Args:
-        indices: measured entries of ``s`` (0 is the flat output :math:`y`, ``n`` is :math:`v`).
+        indices: measured entries of ``s`` (0 is the flat output :math:`y`, ``n`` is :math:`v`;
+            with ``p`` outputs, ``s = [z, v]`` has the stacked chains first, the ``p`` flat
+            inputs at ``n .. n + p - 1``).
         noise_std: one standard deviation per index (a single value is broadcast).
-        n: flat order of the system, so that ``s`` has ``n + 1`` entries.
+        n: flat order of the system (:math:`\sum_i n_i`), so that ``s`` has ``n + p`` entries.
         dropout: probability that a sample is lost.
+        num_outputs: ``p``, the number of flat outputs (of flat inputs in ``s``).
     """
 
     def __init__(
-        self, indices: Sequence[int], noise_std: ArrayLike, n: int, dropout: float = 0.0
+        self,
+        indices: Sequence[int],
+        noise_std: ArrayLike,
+        n: int,
+        dropout: float = 0.0,
+        num_outputs: int = 1,
     ) -> None:
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"n must be an integer >= 1, got {n!r}")
-        self.n = int(n)
+        for name, value in (("n", n), ("num_outputs", num_outputs)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self.n, self.num_outputs = int(n), int(num_outputs)
+        size = self.n + self.num_outputs
         selected = [int(i) for i in np.atleast_1d(indices)]
         if not selected or len(set(selected)) != len(selected):
             raise ValueError(f"indices must be non-empty and distinct, got {indices!r}")
-        if any(not 0 <= i <= self.n for i in selected):
+        if any(not 0 <= i < size for i in selected):
+            entries = "n + 1" if self.num_outputs == 1 else "n + p"
             raise ValueError(
-                f"indices must lie in [0, {self.n}] (s has n + 1 entries), got {indices!r}"
+                f"indices must lie in [0, {size - 1}] (s has {entries} entries), got {indices!r}"
             )
         self.indices = tuple(selected)
         self.dim = len(selected)
         self.noise_std = _noise_vector(noise_std, self.dim)
         self.dropout = _probability(dropout)
-        self._selection = np.eye(self.n + 1)[list(self.indices)]
+        self._size = size
+        self._selection = np.eye(size)[list(self.indices)]
 
     def h(self, s: ArrayLike) -> FloatArray:
-        return _flat_states(s, self.n + 1)[..., list(self.indices)]
+        return _flat_states(s, self._size)[..., list(self.indices)]
 
     def jacobian(self, s: ArrayLike) -> FloatArray:
-        states = _flat_states(s, self.n + 1)
-        return np.broadcast_to(self._selection, (*states.shape[:-1], self.dim, self.n + 1)).copy()
+        states = _flat_states(s, self._size)
+        return np.broadcast_to(self._selection, (*states.shape[:-1], self.dim, self._size)).copy()
 
 
 class PendulumTipSensor(Sensor):
@@ -167,7 +180,8 @@ def make_sensor(spec: Mapping[str, Any], system: FlatSystem) -> Sensor:
 
     Kinds:
         ``"flat_state"``: :class:`FlatStateSensor` with ``indices`` (default: the whole flat
-        state, entries ``0 .. n-1``) on ``n = system.flat_order``.
+        state, entries ``0 .. n-1``) on ``n = system.flat_order`` and the system's
+        ``num_outputs`` flat inputs.
         ``"pendulum_tip"``: :class:`PendulumTipSensor`; only for the ``pendulum`` system,
         ``length`` defaults to the system's rod length.
 
@@ -191,7 +205,9 @@ def make_sensor(spec: Mapping[str, Any], system: FlatSystem) -> Sensor:
     dropout = arguments.get("dropout", 0.0)
     if kind == "flat_state":
         indices = arguments.get("indices", range(system.flat_order))
-        return FlatStateSensor(indices, arguments["noise_std"], system.flat_order, dropout)
+        return FlatStateSensor(
+            indices, arguments["noise_std"], system.flat_order, dropout, system.num_outputs
+        )
     if system.name != "pendulum":
         raise ValueError(f"sensor 'pendulum_tip' needs the pendulum system, got {system.name!r}")
     length = arguments.get("length", system.params.length)

@@ -25,7 +25,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("flatgp_torch.execution", "flatgp_torch.schema", "flatgp_torch.strict_yaml"),
     ("flatgp_torch.systems", "flatgp_torch.references", "flatgp_torch.gp.np_kernels"),
     ("flatgp_torch.gp.defaults",),
-    ("flatgp_torch.gp.posterior_file", "flatgp_torch.sensors"),
+    ("flatgp_torch.gp.posterior_file", "flatgp_torch.sensors", "flatgp_torch.flat_chains"),
     ("flatgp_torch.gp", "flatgp_torch.estimation", "flatgp_torch.control"),
     ("flatgp_torch.simulation",),
     ("flatgp_torch.config_plant",),
