@@ -18,7 +18,8 @@ inputs,
 face minimiser of lowest objective among those that lie in the box: the problem is convex, so the
 global minimiser is the minimiser of the face in whose relative interior it lies (a set of
 minimisers of a singular :math:`H` that is a line or plane also meets a lower face, on which it is
-found). There are at most :math:`3^m` faces (an infinite bound has no face): 9 for a planar
+found). The free face comes first: an unconstrained minimiser inside the box is returned
+at once. There are at most :math:`3^m` faces (an infinite bound has no face): 9 for a planar
 quadrotor's two inputs, each a solve of at most :math:`m \times m`; no iterative solver, no
 tolerance but the feasibility check's :math:`10^{-12}` relative to the bounds.
 
@@ -79,6 +80,8 @@ def box_qp(H: FloatArray, g: FloatArray, u_min: FloatArray, u_max: FloatArray) -
             u[free] = np.linalg.lstsq(2.0 * H[np.ix_(free, free)], rhs, rcond=None)[0]
         if not (np.all(u >= u_min - slack) and np.all(u <= u_max + slack_upper)):
             continue
+        if free.all():  # the unconstrained minimiser lies in the box: it is the optimum
+            return np.minimum(np.maximum(u, u_min), u_max)
         value = float(u @ H @ u + g @ u)
         if value < best_value:
             best, best_value = u, value
