@@ -11,7 +11,9 @@ One frozen dataclass per section; the defaults are the paper's quadrotor experim
     gp:          kernel blocks, prior mean, marginal-likelihood fit
     controllers: the controllers to evaluate and their parameters
     evaluation:  scenarios, input-bound settings, seeds, state feedback (EKF or true state)
+    execution:   where the independent tasks of a run execute
     output:      where run directories go
+    state_constraints: half-space chance constraints on the flat state (the SOCP filters)
 
 Loading is strict (:mod:`flatgp_torch.schema`, :mod:`flatgp_torch.strict_yaml`): unknown
 keys, wrong types, out-of-range values, duplicate YAML keys, non-JSON YAML tags and cross-field
@@ -49,6 +51,7 @@ from flatgp_torch.config_schema import (
     ReferenceConfig,
     ScenarioConfig,
     SensorConfig,
+    StateConstraintConfig,
     SystemConfig,
     TrainingConfig,
     default_controllers,
@@ -71,6 +74,7 @@ __all__ = [
     "ReferenceConfig",
     "ScenarioConfig",
     "SensorConfig",
+    "StateConstraintConfig",
     "SystemConfig",
     "TrainingConfig",
     "apply_overrides",
@@ -119,8 +123,8 @@ def dump_yaml(config: ExperimentConfig) -> str:
 # ---------------------------------------------------------------------------------------------
 
 #: The config sections each pipeline stage reads. ``train`` also reads ``evaluation`` (the
-#: nominal rollout on the first evaluation reference) and ``controllers`` (the SOCP's
-#: :math:`\beta^{1/2}` for the coverage check); ``evaluate`` reads neither ``training`` nor
+#: nominal rollout on the first evaluation reference), ``controllers`` (the SOCP's
+#: :math:`\beta^{1/2}` for the coverage check) and ``state_constraints`` (checked up front); ``evaluate`` reads neither ``training`` nor
 #: ``gp`` (the trained posterior carries them).
 STAGES: Mapping[str, tuple[str, ...]] = {
     "train": (
@@ -134,6 +138,7 @@ STAGES: Mapping[str, tuple[str, ...]] = {
         "evaluation",
         "output",
         "execution",
+        "state_constraints",
     ),
     "evaluate": (
         "system",
@@ -144,6 +149,7 @@ STAGES: Mapping[str, tuple[str, ...]] = {
         "evaluation",
         "output",
         "execution",
+        "state_constraints",
     ),
 }
 

@@ -7,10 +7,21 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
-from flatgp_torch.schema import ALL_POSITIVE, POSITIVE, check
+from flatgp_torch.schema import ALL_POSITIVE, NON_EMPTY, POSITIVE, SchemaError, check, to_data
 
-__all__ = ["EkfConfig", "LqrConfig", "ReferenceConfig", "SensorConfig", "SystemConfig"]
+__all__ = [
+    "PLANE_REFERENCES",
+    "EkfConfig",
+    "LqrConfig",
+    "ReferenceConfig",
+    "SensorConfig",
+    "StateConstraintConfig",
+    "SystemConfig",
+    "max_omega",
+    "reference_arguments",
+]
 
 
 @dataclass(frozen=True)
@@ -68,10 +79,108 @@ class LqrConfig:
     R: float = field(default=0.1, metadata=POSITIVE)
 
 
+#: The plane references of :mod:`flatgp_torch.references` (one scalar reference per flat output),
+#: which :func:`reference_arguments` maps from the config's ``amplitude``/``omega`` form.
+PLANE_REFERENCES = ("circle", "figure_eight", "per_axis_t_sin")
+
+
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """A reference trajectory, ``references.make_reference({"kind", "amplitude", "omega"})``."""
+    r"""A reference trajectory, ``references.make_reference(reference_arguments(...))``.
+
+    For a single flat output ``kind``, ``amplitude`` and ``omega`` are the reference's own
+    arguments. The plane references (:data:`PLANE_REFERENCES`) read them as: ``circle`` of
+    radius ``amplitude``; ``figure_eight`` with axis amplitudes ``amplitudes``
+    (:math:`A_x, A_z`; ``null``: ``amplitude`` on both); ``per_axis_t_sin``
+    :math:`y_i = A_i\, t \sin(\omega r_i t)` with :math:`A_i` = ``amplitudes`` (one per flat
+    output, required) and :math:`r_i` = ``omega_ratios`` (``null``: 1 on every axis).
+    """
 
     kind: str = "t_sin"
     amplitude: float = 1.0
     omega: float = field(default=1.0, metadata=POSITIVE)
+    amplitudes: tuple[float, ...] | None = None
+    omega_ratios: tuple[float, ...] | None = field(default=None, metadata=ALL_POSITIVE)
+
+    def __post_init__(self) -> None:
+        reference_arguments(to_data(self))
+
+    @property
+    def max_omega(self) -> float:
+        r"""The highest angular frequency of the reference (the figure eight's :math:`z` axis
+        runs at :math:`2\omega`), for the Nyquist check."""
+        return max_omega(to_data(self))
+
+
+def _plane_fields(spec: Mapping[str, Any]) -> tuple[Any, Any]:
+    return spec.get("amplitudes"), spec.get("omega_ratios")
+
+
+def reference_arguments(spec: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``make_reference`` arguments of a reference spec ``{kind, amplitude, omega,
+    amplitudes, omega_ratios}`` (the last two optional, see :class:`ReferenceConfig`).
+
+    Raises:
+        ConfigError: ``amplitudes``/``omega_ratios`` given for a kind that does not read them,
+            or of inconsistent lengths.
+    """
+    kind, amplitude, omega = spec["kind"], spec["amplitude"], spec["omega"]
+    amplitudes, ratios = _plane_fields(spec)
+    if kind not in PLANE_REFERENCES or kind == "circle":
+        for key, value in (("amplitudes", amplitudes), ("omega_ratios", ratios)):
+            if value is not None:
+                raise SchemaError(key, f"is not read by reference kind {kind!r}: leave it out")
+        if kind == "circle":
+            return {"kind": kind, "radius": amplitude, "omega": omega}
+        return {"kind": kind, "amplitude": amplitude, "omega": omega}
+    if kind == "figure_eight":
+        if ratios is not None:
+            raise SchemaError("omega_ratios", "is not read by reference kind 'figure_eight'")
+        pair = (amplitude, amplitude) if amplitudes is None else tuple(amplitudes)
+        if len(pair) != 2:
+            raise SchemaError("amplitudes", f"figure_eight needs 2 (A_x, A_z), got {list(pair)}")
+        return {"kind": kind, "amplitude_x": pair[0], "amplitude_z": pair[1], "omega": omega}
+    if amplitudes is None:
+        raise SchemaError("amplitudes", "per_axis_t_sin needs one amplitude per flat output")
+    scale = (1.0,) * len(amplitudes) if ratios is None else tuple(ratios)
+    if len(scale) != len(amplitudes):
+        raise SchemaError(
+            "omega_ratios", f"needs {len(amplitudes)} entries (one per amplitude), got {list(scale)}"
+        )
+    return {
+        "kind": kind,
+        "amplitudes": list(amplitudes),
+        "omegas": [omega * ratio for ratio in scale],
+    }
+
+
+def max_omega(spec: Mapping[str, Any]) -> float:
+    r"""The highest angular frequency [rad/s] of a reference spec (see :class:`ReferenceConfig`)."""
+    _, ratios = _plane_fields(spec)
+    factor = 2.0 if spec["kind"] == "figure_eight" else max(ratios or (1.0,))
+    return float(spec["omega"]) * factor
+
+
+@dataclass(frozen=True)
+class StateConstraintConfig:
+    r"""A half-space chance constraint on the next flat state, :math:`a^\top z^+ \le b` with
+    probability :math:`1 - \epsilon` (:class:`~flatgp_torch.control.chance_constraints.ChanceConstraint`).
+
+    ``a`` has one entry per flat-state coordinate (length :math:`n`); ``slack_weight``
+    (``null``: the CLF slack weight :math:`\rho` of the filter defaults) weighs its slack.
+    """
+
+    a: tuple[float, ...] = field(metadata=NON_EMPTY)
+    b: float
+    epsilon: float = field(metadata=check("in (0, 0.5]", lambda v: 0.0 < v <= 0.5))
+    slack_weight: float | None = field(default=None, metadata=POSITIVE)
+
+    def __post_init__(self) -> None:
+        if not any(self.a):
+            raise SchemaError("a", "must not be all zeros")
+
+    def mapping(self) -> dict[str, Any]:
+        """The mapping :meth:`ChanceConstraint.from_mapping` reads (no ``slack_weight`` key
+        when it is ``null``)."""
+        data = {"a": list(self.a), "b": self.b, "epsilon": self.epsilon}
+        return data if self.slack_weight is None else {**data, "slack_weight": self.slack_weight}

@@ -19,6 +19,7 @@ from flatgp_torch.config_plant import (
     LqrConfig,
     ReferenceConfig,
     SensorConfig,
+    StateConstraintConfig,
     SystemConfig,
 )
 from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
@@ -30,6 +31,7 @@ from flatgp_torch.schema import (
     SchemaError,
     at_least,
     check,
+    describe,
 )
 
 __all__ = [
@@ -41,15 +43,19 @@ __all__ = [
     "ExecutionConfig",
     "ExperimentConfig",
     "GpConfig",
+    "InputBounds",
     "KernelConfig",
     "LqrConfig",
     "OutputConfig",
     "ReferenceConfig",
     "ScenarioConfig",
     "SensorConfig",
+    "StateConstraintConfig",
     "SystemConfig",
     "TrainingConfig",
     "default_controllers",
+    "input_bound_setting",
+    "is_per_channel",
 ]
 
 
@@ -130,7 +136,7 @@ class TrainingConfig:
 
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)
-        _check_below_nyquist("reference.omega", self.reference.omega, self.control_dt)
+        _check_below_nyquist("reference.omega", self.reference.max_omega, self.control_dt)
         available = self.num_samples - self.num_held_out
         if self.num_points > available:
             raise ConfigError(
@@ -291,15 +297,73 @@ def default_controllers() -> tuple[ControllerConfig, ...]:
 
 @dataclass(frozen=True)
 class ScenarioConfig:
-    """A family of evaluation references: one ``kind``/``amplitude`` per ``omegas`` entry."""
+    """A family of evaluation references: one reference per ``omegas`` entry, the other keys
+    as in :class:`~flatgp_torch.config_plant.ReferenceConfig` (``amplitudes`` and
+    ``omega_ratios`` for the plane references)."""
 
     kind: str = "t_sin"
     amplitude: float = 0.2
     omegas: tuple[float, ...] = field(default=(0.3, 0.5, 0.7, 0.9), metadata=ALL_POSITIVE)
+    amplitudes: tuple[float, ...] | None = None
+    omega_ratios: tuple[float, ...] | None = field(default=None, metadata=ALL_POSITIVE)
+
+    def __post_init__(self) -> None:
+        self.references()  # checks the plane-reference keys
 
     def references(self) -> tuple[ReferenceConfig, ...]:
         """One reference per ``omegas`` entry, in order."""
-        return tuple(ReferenceConfig(self.kind, self.amplitude, omega) for omega in self.omegas)
+        return tuple(
+            ReferenceConfig(self.kind, self.amplitude, omega, self.amplitudes, self.omega_ratios)
+            for omega in self.omegas
+        )
+
+
+#: One input-bound setting: ``None`` (unbounded), ``(u_min, u_max)`` of a single input, or one
+#: ``(u_min, u_max)`` pair (or ``None``: that channel unbounded) per input of a multi-input plant.
+InputBounds = tuple[float, float] | tuple[tuple[float, float] | None, ...] | None
+
+
+def _pair(key: str, value: Any) -> tuple[float, float]:
+    """A ``[u_min, u_max]`` pair of finite numbers with ``u_min < u_max``."""
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(key, f"expected a list, got {describe(value)}")
+    if len(value) != 2:
+        raise ConfigError(key, f"expected a list of 2 values, got {list(value)}")
+    for index, item in enumerate(value):
+        if not (_is_number(item) and math.isfinite(item)):
+            raise ConfigError(f"{key}.{index}", f"expected a finite number, got {describe(item)}")
+    low, high = float(value[0]), float(value[1])
+    if not low < high:
+        raise ConfigError(key, f"needs u_min < u_max, got {[low, high]}")
+    return low, high
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def input_bound_setting(key: str, value: Any) -> InputBounds:
+    """One entry of ``evaluation.input_bounds``, normalised (see :data:`InputBounds`): ``null``,
+    ``[u_min, u_max]``, or a list of per-channel ``[u_min, u_max]`` / ``null`` entries."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)) and value and all(_is_number(v) for v in value):
+        return _pair(key, value)
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ConfigError(
+            key, f"expected null, [u_min, u_max] or a list of per-input pairs, got {value!r}"
+        )
+    channels = tuple(
+        None if item is None else _pair(f"{key}.{index}", item) for index, item in enumerate(value)
+    )
+    if all(channel is None for channel in channels):
+        raise ConfigError(key, "every channel is null: write null for no input bounds")
+    return channels
+
+
+def is_per_channel(bounds: InputBounds) -> bool:
+    """Whether an input-bound setting lists one entry per input (a multi-input plant)."""
+    return bounds is not None and not _is_number(bounds[0])
 
 
 @dataclass(frozen=True)
@@ -308,7 +372,9 @@ class EvaluationConfig:
 
     ``input_bounds`` lists the settings: ``null`` (unconstrained) or ``[u_min, u_max]``; the
     default constrained setting is the paper's :math:`|u| \le 15` on the quadrotor's commanded
-    pitch, read as degrees (:math:`\pm 0.2618` rad; 15 rad is no pitch command).
+    pitch, read as degrees (:math:`\pm 0.2618` rad; 15 rad is no pitch command). A plant of
+    :math:`m > 1` inputs takes one entry per input instead, each ``[u_min, u_max]`` or ``null``
+    (that channel unbounded), e.g. ``[null, [-0.26, 0.26]]``.
     ``state_feedback`` ``"ekf"`` closes the loop through sensors and the EKF, ``"true"`` feeds
     the true flat state (the paper's setting; noise-free, hence run for the first seed only).
     ``sweeps`` maps dotted config keys to lists of values; the grid is repeated for every
@@ -319,7 +385,7 @@ class EvaluationConfig:
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
-    input_bounds: tuple[tuple[float, float] | None, ...] = field(
+    input_bounds: tuple[Any, ...] = field(
         default=(None, (-math.radians(15.0), math.radians(15.0))), metadata=NON_EMPTY
     )
     duration: float = field(default=10.0, metadata=POSITIVE)
@@ -335,13 +401,19 @@ class EvaluationConfig:
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)
         for index, scenario in enumerate(self.scenarios):
-            for position, omega in enumerate(scenario.omegas):
-                _check_below_nyquist(f"scenarios.{index}.omegas.{position}", omega, self.control_dt)
-        for index, bounds in enumerate(self.input_bounds):
-            if bounds is not None and not bounds[0] < bounds[1]:
-                raise ConfigError(
-                    f"input_bounds.{index}", f"needs u_min < u_max, got {list(bounds)}"
+            for position, reference in enumerate(scenario.references()):
+                _check_below_nyquist(
+                    f"scenarios.{index}.omegas.{position}", reference.max_omega, self.control_dt
                 )
+        settings = tuple(
+            input_bound_setting(f"input_bounds.{index}", bounds)
+            for index, bounds in enumerate(self.input_bounds)
+        )
+        if len({is_per_channel(bounds) for bounds in settings if bounds is not None}) > 1:
+            raise ConfigError(
+                "input_bounds", "mixes [u_min, u_max] settings with per-input lists"
+            )
+        object.__setattr__(self, "input_bounds", settings)
 
 
 @dataclass(frozen=True)
@@ -401,6 +473,7 @@ class ExperimentConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    state_constraints: tuple[StateConstraintConfig, ...] = ()
 
     def __post_init__(self) -> None:
         if self.controllers is None:

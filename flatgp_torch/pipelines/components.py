@@ -22,6 +22,9 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from flatgp_torch.config import ConfigError, ControllerConfig, ExperimentConfig, ReferenceConfig
+from flatgp_torch.config_plant import reference_arguments
+from flatgp_torch.config_schema import InputBounds, is_per_channel
+from flatgp_torch.control.chance_constraints import ChanceConstraint
 from flatgp_torch.control.clf import ClfDesign, lqr_clf
 from flatgp_torch.control.controllers import CONTROLLERS, Controller, Posterior, make_controller
 from flatgp_torch.control.settings import FilterSettings
@@ -31,7 +34,11 @@ from flatgp_torch.schema import to_data, unknown_message
 from flatgp_torch.sensors import Sensor, make_sensor
 from flatgp_torch.systems import SYSTEMS, FlatSystem, make_system
 
-__all__ = ["Components", "build_components", "reference_from_config"]
+__all__ = ["SINGLE_INPUT_CONTROLLERS", "Components", "build_components", "reference_from_config"]
+
+#: Controllers whose error bound is scalar (one flat input, one input): refused for a plant with
+#: several inputs or flat outputs.
+SINGLE_INPUT_CONTROLLERS = ("robust_lqr", "robust_lqr_exact")
 
 T = TypeVar("T")
 
@@ -47,9 +54,10 @@ def _keyed(key: str, build: Callable[[], T]) -> T:
 
 
 def reference_from_config(spec: ReferenceConfig | Mapping[str, Any], key: str) -> Reference:
-    """``references.make_reference`` of a reference section (or spec mapping) found at ``key``."""
-    data = to_data(spec)
-    return _keyed(key, lambda: make_reference(data))
+    """``references.make_reference`` of a reference section (or spec mapping ``{kind, amplitude,
+    omega}`` plus the optional plane-reference keys) found at ``key``."""
+    data = dict(to_data(spec))
+    return _keyed(key, lambda: make_reference(reference_arguments(data)))
 
 
 #: The SOCP parameters that are filter settings (the input bounds come from the evaluation).
@@ -83,6 +91,21 @@ class Components:
         """``n``, the length of the flat state."""
         return self.plant.flat_order
 
+    @property
+    def flat_orders(self) -> int | tuple[int, ...]:
+        r"""What the CLF, the EKF and the references take: ``n`` for one flat output, else the
+        orders :math:`(n_1, \dots, n_p)`."""
+        return self.plant.flat_orders if self.multivariable else self.plant.flat_order
+
+    @property
+    def multivariable(self) -> bool:
+        """Whether the plant has several inputs or several flat outputs."""
+        return self.plant.num_inputs > 1 or self.plant.num_outputs > 1
+
+    def state_constraints(self) -> list[dict[str, Any]]:
+        """The ``state_constraints`` section as the mappings the SOCP controller reads."""
+        return [entry.mapping() for entry in self.config.state_constraints]
+
     def sensor(self) -> Sensor:
         """A fresh sensor of the config's ``sensor`` section for the plant.
 
@@ -98,11 +121,13 @@ class Components:
             spec["indices"] = list(section.indices)
         return _keyed("sensor", lambda: make_sensor(spec, self.plant))
 
-    def controller(
-        self, index: int, posterior: Posterior, input_bounds: tuple[float, float] | None
-    ) -> Controller:
-        """Controller ``controllers[index]`` of the config, for one input-bound setting."""
+    def controller(self, index: int, posterior: Posterior, input_bounds: InputBounds) -> Controller:
+        """Controller ``controllers[index]`` of the config, for one input-bound setting; the
+        ``socp`` entries also get the ``state_constraints`` (when there are any)."""
         entry = self.config.controllers[index]
+        extra = {}
+        if entry.name == "socp" and self.config.state_constraints:
+            extra["state_constraints"] = self.state_constraints()
         return _keyed(
             f"controllers.{index}.params",
             lambda: make_controller(
@@ -112,6 +137,7 @@ class Components:
                 posterior=posterior,
                 input_bounds=input_bounds,
                 **entry.params,
+                **extra,
             ),
         )
 
@@ -120,7 +146,7 @@ class Components:
         return _keyed(
             "ekf",
             lambda: FlatStateEKF(
-                self.flat_order, dt, self.sensor(), process_noise=self.config.ekf.process_noise
+                self.flat_orders, dt, self.sensor(), process_noise=self.config.ekf.process_noise
             ),
         )
 
@@ -154,7 +180,9 @@ def build_components(config: ExperimentConfig) -> Components:
             "lqr.Q",
             f"needs {n} weights (the flat order of {section.name!r}), got {list(config.lqr.Q)}",
         )
-    clf = _keyed("lqr", lambda: lqr_clf(n, config.lqr.Q, config.lqr.R))
+    multivariable = plant.num_inputs > 1 or plant.num_outputs > 1
+    orders = plant.flat_orders if multivariable else n
+    clf = _keyed("lqr", lambda: lqr_clf(orders, config.lqr.Q, config.lqr.R))
     for index, entry in enumerate(config.controllers):
         if entry.name not in CONTROLLERS:
             close = difflib.get_close_matches(entry.name, CONTROLLERS, n=1)
@@ -162,12 +190,63 @@ def build_components(config: ExperimentConfig) -> Components:
             raise ConfigError(
                 f"controllers.{index}.name", f"unknown controller {entry.name!r} ({hint})"
             )
+        if multivariable and entry.name in SINGLE_INPUT_CONTROLLERS:
+            raise ConfigError(
+                f"controllers.{index}.name",
+                f"{entry.name} bounds one scalar flat input and is not defined for"
+                f" {section.name!r} (m = {plant.num_inputs} inputs, p = {plant.num_outputs}"
+                " flat outputs)",
+            )
         if entry.name == "socp":
             _check_filter_parameters(index, entry)
     components = Components(config=config, plant=plant, nominal=nominal, clf=clf)
-    components.ekf(config.training.control_dt)  # validates the sensor and EKF sections
-    reference_from_config(config.training.reference, "training.reference")
-    for index, scenario in enumerate(config.evaluation.scenarios):
-        for reference in scenario.references():
-            reference_from_config(reference, f"evaluation.scenarios.{index}")
+    if "ekf" in config.training.targets or "ekf" in config.evaluation.state_feedback:
+        components.ekf(config.training.control_dt)  # validates the sensor and EKF sections
+    _check_references(config, plant)
+    _check_input_bounds(config, plant)
+    _check_state_constraints(config, n)
     return components
+
+
+def _check_references(config: ExperimentConfig, plant: FlatSystem) -> None:
+    """Every reference builds and has one axis per flat output of the plant."""
+    found = [(config.training.reference, "training.reference")]
+    for index, scenario in enumerate(config.evaluation.scenarios):
+        found += [(reference, f"evaluation.scenarios.{index}") for reference in scenario.references()]
+    for spec, key in found:
+        axes = reference_from_config(spec, key).num_outputs
+        if axes != plant.num_outputs:
+            raise ConfigError(
+                f"{key}.kind",
+                f"reference {spec.kind!r} has {axes} axes but {config.system.name!r} has"
+                f" {plant.num_outputs} flat outputs",
+            )
+
+
+def _check_input_bounds(config: ExperimentConfig, plant: FlatSystem) -> None:
+    """``[u_min, u_max]`` settings for one input, one entry per input for several."""
+    m = plant.num_inputs
+    for index, bounds in enumerate(config.evaluation.input_bounds):
+        if bounds is None:
+            continue
+        key = f"evaluation.input_bounds.{index}"
+        if m == 1 and is_per_channel(bounds):
+            raise ConfigError(key, f"{config.system.name!r} has one input: write [u_min, u_max]")
+        if m > 1 and (not is_per_channel(bounds) or len(bounds) != m):
+            raise ConfigError(
+                key,
+                f"needs {m} entries, one [u_min, u_max] or null per input of"
+                f" {config.system.name!r}, got {to_data(bounds)}",
+            )
+
+
+def _check_state_constraints(config: ExperimentConfig, n: int) -> None:
+    """Each ``state_constraints`` entry is a valid chance constraint on the ``n`` flat states."""
+    for index, entry in enumerate(config.state_constraints):
+        key = f"state_constraints.{index}"
+        if len(entry.a) != n:
+            raise ConfigError(
+                f"{key}.a",
+                f"needs {n} entries (the flat state of {config.system.name!r}), got {len(entry.a)}",
+            )
+        _keyed(key, lambda entry=entry: ChanceConstraint.from_mapping(entry.mapping()))
