@@ -37,8 +37,9 @@ class TrainingData:
     Attributes:
         t: ``(N,)`` sample times :math:`t_k` [s].
         z: ``(N, n)`` estimated flat states :math:`\hat z_k` (GP inputs, with ``u``).
-        u: ``(N,)`` inputs :math:`u_{k-1}` applied over the step before each sample.
-        v: ``(N,)`` estimated flat inputs (GP targets).
+        u: ``(N,)`` inputs :math:`u_{k-1}` applied over the step before each sample
+            (``(N, m)`` for :math:`m > 1` inputs).
+        v: ``(N,)`` estimated flat inputs (GP targets; ``(N, p)`` for :math:`p > 1` flat outputs).
         z_true, v_true: the simulator's truth at the same samples (diagnostics only).
         rmse: offline estimation errors over samples ``1 .. T - 1`` of the run (not only the
             kept ones), keys as in :func:`flatgp_torch.pipelines.collect.collect_training_data`.
@@ -65,10 +66,11 @@ class TrainingData:
                 f"z and z_true must have shape ({size}, n), got {self.z.shape} and {self.z_true.shape}"
             )
         for name in ("u", "v", "v_true"):
-            if getattr(self, name).shape != (size,):
-                raise ValueError(
-                    f"{name} must have shape ({size},), got {getattr(self, name).shape}"
-                )
+            array = getattr(self, name)
+            if array.shape[:1] != (size,) or array.ndim > 2 or 0 in array.shape:
+                raise ValueError(f"{name} must have shape ({size},) or ({size}, k), got {array.shape}")
+        if self.v_true.shape != self.v.shape:
+            raise ValueError(f"v_true has shape {self.v_true.shape}, v {self.v.shape}")
 
     @property
     def num_points(self) -> int:
@@ -76,13 +78,23 @@ class TrainingData:
         return self.t.shape[0]
 
     @property
+    def num_inputs(self) -> int:
+        """``m``."""
+        return 1 if self.u.ndim == 1 else self.u.shape[1]
+
+    @property
+    def num_outputs(self) -> int:
+        """``p``, the number of flat outputs (columns of the targets)."""
+        return 1 if self.v.ndim == 1 else self.v.shape[1]
+
+    @property
     def train_x(self) -> FloatArray:
-        """GP inputs ``[z, u]``, ``(N, n + 1)``."""
+        """GP inputs ``[z, u]``, ``(N, n + m)``."""
         return np.column_stack([self.z, self.u])
 
     @property
     def train_y(self) -> FloatArray:
-        """GP targets ``v``, ``(N,)``."""
+        """GP targets ``v``, ``(N,)`` (``(N, p)`` for several flat outputs)."""
         return self.v
 
     def target_error(self) -> FloatArray:

@@ -55,15 +55,17 @@ def estimation_rmse(
 ) -> dict[str, float]:
     r"""Root-mean-square error of every entry of :math:`\hat s = [\hat z, \hat v]`.
 
-    Keys ``"z0"``, ..., ``"z{n-1}"`` (the derivatives of :math:`y`) and ``"v"``.
+    Keys ``"z0"``, ..., ``"z{n-1}"`` (the flat state) and ``"v"`` (``"v0"``, ..., ``"v{p-1}"``
+    for :math:`p > 1` flat outputs).
     """
-    truth = np.column_stack(
-        [np.asarray(z_true, dtype=np.float64), np.asarray(v_true, dtype=np.float64)]
-    )
+    z_true = np.asarray(z_true, dtype=np.float64)
+    v_true = np.asarray(v_true, dtype=np.float64)
+    truth = np.column_stack([z_true, v_true])
     if truth.shape != estimate.s.shape:
         raise ValueError(f"truth has shape {truth.shape}, the estimate {estimate.s.shape}")
     errors = np.sqrt(np.mean((estimate.s - truth) ** 2, axis=0))
-    names = [f"z{i}" for i in range(truth.shape[1] - 1)] + ["v"]
+    outputs = ["v"] if v_true.ndim == 1 else [f"v{i}" for i in range(v_true.shape[1])]
+    names = [f"z{i}" for i in range(z_true.shape[1])] + outputs
     return {name: float(value) for name, value in zip(names, errors, strict=True)}
 
 
@@ -74,6 +76,7 @@ def collect_training_data(
     estimator_in_loop: bool = False,
     input_bounds: tuple[float, float] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    estimate: bool = True,
 ) -> TrainingData:
     r"""Run the paper's training experiment of ``components`` and return the training set.
 
@@ -89,18 +92,22 @@ def collect_training_data(
         input_bounds: ``(u_min, u_max)`` saturation of the controller, or ``None``.
         metadata: extra JSON-serialisable provenance (e.g. the config hash), stored as
             ``provenance["metadata"]``.
+        estimate: run the sensors and the offline EKF pass. Without (only ``exact`` targets
+            are wanted) the rollout has no sensor, ``z``/``v`` are the simulator's truth (as
+            :func:`with_targets` ``"exact"`` makes them) and ``rmse`` is empty.
 
     Returns:
         The training set; its ``rmse`` has keys ``"filtered_z0"``, ..., ``"filtered_v"`` and
         ``"smoothed_z0"``, ..., ``"smoothed_v"`` (offline pass, samples ``1 .. T - 1``).
     """
+    if estimator_in_loop and not estimate:
+        raise ValueError("estimator_in_loop needs estimate=True (the EKF and its sensors)")
     plant, nominal, clf = components.plant, components.nominal, components.clf
     training, settings = components.config.training, components.config.ekf
-    n = plant.flat_order
     reference = reference_from_config(training.reference, "training.reference")
-    sensor = components.sensor()
+    sensor = components.sensor() if estimate else None
     bounds = None if input_bounds is None else (float(input_bounds[0]), float(input_bounds[1]))
-    ekf = components.ekf(training.control_dt)
+    ekf = components.ekf(training.control_dt) if estimate else None
     rollout = simulate(
         plant,
         NominalLQR(nominal, clf, bounds),
@@ -112,24 +119,49 @@ def collect_training_data(
         estimator=ekf if estimator_in_loop else None,
         seed=training.seed,
         input_bounds=bounds,
-        process_model=nominal if settings.nominal_input else None,
+        process_model=nominal if settings.nominal_input and estimate else None,
     )
+    later = slice(1, None)
+    keep = evenly_spaced_indices(rollout.t.shape[0] - 1, num_points)
+    v_true = np.asarray(plant.flat_input(rollout.z_true[later], rollout.u[:-1]), dtype=np.float64)
+    provenance = {
+        "plant": plant.to_spec(),
+        "nominal": nominal.to_spec(),
+        "reference": type(reference).__name__,
+        "sensor": None,
+        "lqr": {"Q": np.asarray(clf.Q).tolist(), "R": np.asarray(clf.R).tolist()},
+        "duration": float(training.duration),
+        "control_dt": float(training.control_dt),
+        "sim_dt": float(training.sim_dt),
+        "seed": int(training.seed),
+        "estimator_in_loop": bool(estimator_in_loop),
+        "input_bounds": None if bounds is None else list(bounds),
+        "num_samples": int(rollout.t.shape[0]),
+        "metadata": dict(metadata or {}),
+    }
+    if ekf is None:
+        return TrainingData(
+            t=rollout.t[later][keep],
+            z=rollout.z_true[later][keep],
+            u=rollout.u[:-1][keep],
+            v=v_true[keep],
+            z_true=rollout.z_true[later][keep],
+            v_true=v_true[keep],
+            provenance={**provenance, "estimated": False},
+        )
     # Offline pass from what the experimenter knows at t = 0: the reference, the nominal model
     # and the first applied input.
-    z_ref0, _ = reference.flat(0.0, n)
+    z_ref0, _ = reference.flat(0.0, components.flat_orders)
     ekf.reset(np.append(z_ref0, nominal.flat_input(z_ref0, rollout.u[0])))
     # With nominal_input the pass predicts nu_k = psi_hat(z_hat_{k|k}, u_k) from its own
     # filtered estimates: it uses the measurements and the applied inputs only.
     process = {"process_model": nominal, "inputs": rollout.u} if settings.nominal_input else {}
     filtered = ekf.run(rollout.measurements, **process)
     smoothed = rts_smooth(filtered)
-    estimate = smoothed if settings.smooth else filtered
+    estimates = smoothed if settings.smooth else filtered
 
     # The EKF's v at sample k is psi(z(t_k), u_{k-1}), as the simulator measures it. Sample 0
     # (under the simulator's u_{-1} = 0) pairs with no applied input: it is left out.
-    later = slice(1, None)
-    keep = evenly_spaced_indices(rollout.t.shape[0] - 1, num_points)
-    v_true = np.asarray(plant.flat_input(rollout.z_true[later], rollout.u[:-1]), dtype=np.float64)
     rmse = {
         f"{label}_{key}": value
         for label, result in (("filtered", filtered), ("smoothed", smoothed))
@@ -137,34 +169,23 @@ def collect_training_data(
             FlatEstimate(result.s[later], result.P[later]), rollout.z_true[later], v_true
         ).items()
     }
-    provenance = {
-        "plant": plant.to_spec(),
-        "nominal": nominal.to_spec(),
-        "reference": type(reference).__name__,
-        "sensor": {
+    provenance.update(
+        sensor={
             "kind": type(sensor).__name__,
             "noise_std": np.asarray(sensor.noise_std).tolist(),
             "dropout": float(sensor.dropout),
         },
-        "lqr": {"Q": np.asarray(clf.Q).tolist(), "R": np.asarray(clf.R).tolist()},
-        "duration": float(training.duration),
-        "control_dt": float(training.control_dt),
-        "sim_dt": float(training.sim_dt),
-        "process_noise": float(settings.process_noise),
-        "seed": int(training.seed),
-        "smooth": bool(settings.smooth),
-        "nominal_input": bool(settings.nominal_input),
-        "estimator_in_loop": bool(estimator_in_loop),
-        "input_bounds": None if bounds is None else list(bounds),
-        "num_samples": int(rollout.t.shape[0]),
-        "skipped_updates": int(ekf.skipped_updates),
-        "metadata": dict(metadata or {}),
-    }
+        process_noise=float(settings.process_noise),
+        smooth=bool(settings.smooth),
+        nominal_input=bool(settings.nominal_input),
+        skipped_updates=int(ekf.skipped_updates),
+        estimated=True,
+    )
     return TrainingData(
         t=rollout.t[later][keep],
-        z=estimate.z[later][keep],
+        z=estimates.z[later][keep],
         u=rollout.u[:-1][keep],
-        v=estimate.v[later][keep],
+        v=estimates.v[later][keep],
         z_true=rollout.z_true[later][keep],
         v_true=v_true[keep],
         rmse=rmse,
@@ -183,6 +204,8 @@ def with_targets(data: TrainingData, targets: str) -> TrainingData:
     if targets not in TARGETS:
         raise ValueError(f"targets must be one of {list(TARGETS)}, got {targets!r}")
     provenance = {**data.provenance, "targets": targets}
+    if targets == "ekf" and data.provenance.get("estimated") is False:
+        raise ValueError("ekf targets need a training run collected with its EKF pass")
     if targets == "ekf":
         return dataclasses.replace(data, provenance=provenance)
     return dataclasses.replace(data, z=data.z_true, v=data.v_true, provenance=provenance)

@@ -50,7 +50,7 @@ from typing import Any
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig
 from flatgp_torch.execution import run_tasks
-from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+from flatgp_torch.gp.posterior import AffinePosterior
 from flatgp_torch.pipelines.calibration_records import (
     bound_coverage_record,
     calibration_record,
@@ -76,7 +76,7 @@ from flatgp_torch.pipelines.rollout_tasks import (
     rollout_row,
     run_batch,
 )
-from flatgp_torch.pipelines.run_posteriors import PanelModels, PosteriorSet
+from flatgp_torch.pipelines.run_posteriors import PanelModels, PosteriorSet, load_run_posterior
 from flatgp_torch.pipelines.run_warnings import evaluation_warnings
 from flatgp_torch.pipelines.seed_runs import seed_posteriors
 from flatgp_torch.pipelines.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
@@ -137,7 +137,7 @@ class EvaluationSetup:
 def _load_checked(path: Path, components: Components) -> AffinePosterior:
     """The posterior at ``path``, checked to belong to the config's system."""
     try:
-        posterior = load_posterior(path)
+        posterior = load_run_posterior(path)
     except (ValueError, OSError) as error:
         raise ValueError(f"cannot load posterior {str(path)!r}: {error}") from None
     system = experiment_metadata(posterior).get("system", {})

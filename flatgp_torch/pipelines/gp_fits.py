@@ -1,10 +1,17 @@
 r"""The GP fits of the training pipeline (torch side): the forward control-affine GP, exact or
 sparse (``gp.inducing_points``), and the inverse GP of the robust LQR of [5], with the config's
 optimiser, restarts and thread count, and the records the training summary keeps of each fit.
+
+A plant of :math:`p > 1` flat outputs gets one exact GP per output, all outputs and restarts
+trained as ONE batched model (:func:`~flatgp_torch.gp.multi_output.fit_multi_output`, Adam),
+output :math:`i` with the prior mean :math:`\hat\alpha_i(z) + \hat\beta_i(z) u` of the nominal
+model (:func:`output_mean`); :func:`check_multi_output_gp` refuses the settings that fit does
+not offer.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 from collections.abc import Callable
@@ -13,12 +20,16 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import GpConfig, KernelConfig
+from flatgp_torch.config import ConfigError, GpConfig, KernelConfig
 from flatgp_torch.data import TrainingData
 from flatgp_torch.pipelines.components import Components
 
 __all__ = [
     "block_kernel",
+    "check_multi_output_gp",
+    "fit_multi_output_forward",
+    "multi_output_fit_summary",
+    "output_mean",
     "fit_forward",
     "fit_inverse",
     "fit_summary",
@@ -151,3 +162,84 @@ def fit_summary(record: Any, sparse: bool = False) -> dict[str, Any]:
         steps = np.linspace(0, len(trace) - 1, min(_TRACE_POINTS, len(trace))).round().astype(int)
         fit["elbo_per_point_trace"] = {"step": steps.tolist(), "elbo": trace[steps].tolist()}
     return fit
+
+
+def check_multi_output_gp(config: GpConfig) -> None:
+    """Refuse the ``gp`` settings the batched fit of several flat outputs does not offer: it
+    fits exact GPs with Adam and the default kernel blocks (``ScaleKernel(RBF(ARD))``)."""
+    default = GpConfig()
+    unsupported = {
+        "optimizer": (config.optimizer != "adam", "set gp.optimizer: adam"),
+        "inducing_points": (config.inducing_points is not None, "leave it null (exact GPs)"),
+        "alpha_kernel": (config.alpha_kernel != default.alpha_kernel, "leave it out"),
+        "beta_kernel": (config.beta_kernel != default.beta_kernel, "leave it out"),
+        "calibrate_beta": (config.calibrate_beta, "leave it false"),
+    }
+    for key, (refused, fix) in unsupported.items():
+        if refused:
+            raise ConfigError(
+                f"gp.{key}",
+                f"not supported for several flat outputs (one batched Adam fit of exact GPs"
+                f" with the default kernels): {fix}",
+            )
+
+
+def output_mean(nominal: Any, output: int) -> Any:
+    r"""The prior mean :math:`\hat\alpha_i(z) + \hat\beta_i(z) u` of flat output ``output`` of
+    the nominal model (an :class:`~flatgp_torch.gp.means.AffineMean`); its ``spec`` names the
+    system, its parameters and the ``output``."""
+    from flatgp_torch.gp.means import AffineMean
+
+    spec = {"system": nominal.name, "params": dataclasses.asdict(nominal.params), "output": output}
+    return AffineMean(
+        lambda z: nominal.alpha(z)[..., output],
+        lambda z: nominal.beta(z)[..., output, :],
+        num_inputs=nominal.num_inputs,
+        spec=spec,
+    )
+
+
+def fit_multi_output_forward(components: Components, data: TrainingData) -> Any:
+    """One GP per flat output of ``data`` (targets ``(N, p)``), outputs x restarts in one batch
+    (:func:`~flatgp_torch.gp.multi_output.fit_multi_output`), with the config's settings."""
+    import torch
+
+    from flatgp_torch.gp.multi_output import fit_multi_output
+
+    config = components.config.gp
+    dtype = getattr(torch, config.dtype)
+    nominal = components.nominal
+    means = (
+        [output_mean(nominal, i) for i in range(data.num_outputs)] if config.nominal_mean else None
+    )
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        with threadpool_limits(limits=config.threads):
+            return fit_multi_output(
+                torch.as_tensor(data.train_x, dtype=dtype),
+                torch.as_tensor(data.train_y, dtype=dtype),
+                num_inputs=data.num_inputs,
+                mean_modules=means,
+                iterations=config.iterations,
+                lr=config.lr,
+                restarts=config.restarts,
+                seed=components.config.training.seed,
+                progress=sys.stderr.isatty(),
+                max_cholesky_size=config.max_cholesky_size,
+            )
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def multi_output_fit_summary(fit: Any) -> dict[str, Any]:
+    """Per output: the final marginal log-likelihood per data point of every restart and the
+    restart kept; the batched chunks' sizes and wall time."""
+    return {
+        "final_mll_per_point": (-np.asarray(fit.final_loss)).tolist(),
+        "best_restart": list(fit.best),
+        "batch_sizes": [size for record in fit.records for size in record.batch_sizes],
+        "optimizer": fit.records[0].optimizer,
+        "jitter": max(float(record.jitter) for record in fit.records),
+        "wall_time_s": round(sum(float(record.wall_time_s) for record in fit.records), 3),
+    }

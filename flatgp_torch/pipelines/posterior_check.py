@@ -19,6 +19,7 @@ from flatgp_torch.control.settings import FilterSettings
 from flatgp_torch.data import TrainingData
 from flatgp_torch.pipelines.components import Components, reference_from_config
 from flatgp_torch.report.calibration import calibration, conformal_beta_half
+from flatgp_torch.schema import to_data
 from flatgp_torch.simulation import Rollout, simulate
 
 __all__ = [
@@ -66,6 +67,33 @@ class PosteriorCheck:
             beta_half=beta_half,
         )
 
+    @classmethod
+    def per_output(
+        cls,
+        posterior: Any,
+        nominal: Any,
+        t: np.ndarray,
+        z: np.ndarray,
+        u: np.ndarray,
+        v_true: np.ndarray,
+        beta_half: float,
+    ) -> tuple[PosteriorCheck, ...]:
+        """One check per flat output of a multi-output posterior: ``u`` (T, m), ``v_true`` (T, p)."""
+        mean, var = posterior.predict(z, u)
+        nominal_v = np.asarray(nominal.flat_input(z, u), dtype=np.float64)
+        truth = np.asarray(v_true, dtype=np.float64)
+        return tuple(
+            cls(
+                t=np.asarray(t, dtype=np.float64),
+                v_true=truth[:, i],
+                mean=mean[:, i],
+                sigma=np.sqrt(np.maximum(var[:, i], 0.0)),
+                nominal=nominal_v[:, i],
+                beta_half=beta_half,
+            )
+            for i in range(truth.shape[1])
+        )
+
     def summary(self) -> dict[str, Any]:
         r"""Sample count and time span, RMSE of :math:`\mu` and of the nominal model, coverage."""
         error = self.mean - self.v_true
@@ -81,9 +109,10 @@ class PosteriorCheck:
 
 
 def evaluation_reference_spec(config: ExperimentConfig) -> dict[str, Any]:
-    r"""The first evaluation reference: first scenario at its first :math:`\omega`."""
-    scenario = config.evaluation.scenarios[0]
-    return {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": scenario.omegas[0]}
+    r"""The first evaluation reference: first scenario at its first :math:`\omega` (the
+    plane-reference keys only when set)."""
+    reference = to_data(config.evaluation.scenarios[0].references()[0])
+    return {key: value for key, value in reference.items() if value is not None}
 
 
 def evaluation_reference_rollout(components: Components) -> Rollout:

@@ -34,9 +34,13 @@ from flatgp_torch.config import ExperimentConfig, from_dict, to_dict
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.control.controllers import Controller
 from flatgp_torch.gp.inverse_posterior import InversePosterior
-from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
+from flatgp_torch.gp.posterior import AffinePosterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.pipelines.run_posteriors import PanelModels, load_inverse_posterior
+from flatgp_torch.pipelines.run_posteriors import (
+    PanelModels,
+    load_inverse_posterior,
+    load_run_posterior,
+)
 from flatgp_torch.report.calibration import Calibration, calibration
 from flatgp_torch.simulation import Rollout, simulate_batch
 
@@ -275,7 +279,7 @@ def _components(config_text: str) -> Components:
 
 @functools.lru_cache(maxsize=64)
 def _posterior(path: str) -> AffinePosterior:
-    return load_posterior(path)
+    return load_run_posterior(path)
 
 
 @functools.lru_cache(maxsize=64)
