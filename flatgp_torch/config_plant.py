@@ -145,7 +145,8 @@ def reference_arguments(spec: Mapping[str, Any]) -> dict[str, Any]:
     scale = (1.0,) * len(amplitudes) if ratios is None else tuple(ratios)
     if len(scale) != len(amplitudes):
         raise SchemaError(
-            "omega_ratios", f"needs {len(amplitudes)} entries (one per amplitude), got {list(scale)}"
+            "omega_ratios",
+            f"needs {len(amplitudes)} entries (one per amplitude), got {list(scale)}",
         )
     return {
         "kind": kind,

@@ -410,9 +410,7 @@ class EvaluationConfig:
             for index, bounds in enumerate(self.input_bounds)
         )
         if len({is_per_channel(bounds) for bounds in settings if bounds is not None}) > 1:
-            raise ConfigError(
-                "input_bounds", "mixes [u_min, u_max] settings with per-input lists"
-            )
+            raise ConfigError("input_bounds", "mixes [u_min, u_max] settings with per-input lists")
         object.__setattr__(self, "input_bounds", settings)
 
 

@@ -68,7 +68,9 @@ class TrainingData:
         for name in ("u", "v", "v_true"):
             array = getattr(self, name)
             if array.shape[:1] != (size,) or array.ndim > 2 or 0 in array.shape:
-                raise ValueError(f"{name} must have shape ({size},) or ({size}, k), got {array.shape}")
+                raise ValueError(
+                    f"{name} must have shape ({size},) or ({size}, k), got {array.shape}"
+                )
         if self.v_true.shape != self.v.shape:
             raise ValueError(f"v_true has shape {self.v_true.shape}, v {self.v.shape}")
 

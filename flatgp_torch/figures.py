@@ -1,4 +1,5 @@
-r"""PNG figures of the runs: grouped bar charts, time-series plots and GP posterior bands.
+r"""PNG figures of the runs: grouped bar charts, time-series plots, GP posterior bands and paths
+in the plane.
 
 The functions take plain arrays and labels (no knowledge of result rows), draw with
 matplotlib's object-oriented API on an Agg canvas (no ``pyplot``, no global backend switch,
@@ -34,6 +35,7 @@ __all__ = [
     "band_panels",
     "grouped_bar_chart",
     "line_plot",
+    "path_plot",
     "xy_plot",
 ]
 
@@ -242,5 +244,34 @@ def xy_plot(
     if title:
         ax.set_title(title)
     ax.legend(fontsize="small", ncol=2)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def path_plot(
+    path: Path,
+    paths: Sequence[XYSeries],
+    *,
+    reference: XYSeries,
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+) -> Path:
+    """Curves in the plane at equal scale on both axes: the dashed ``reference`` and one line
+    per entry of ``paths`` (no markers; the reference's start marked)."""
+    if not paths:
+        raise ValueError("paths: need at least one XYSeries")
+    fig = Figure(figsize=(6.0, 5.4))
+    ax = fig.add_subplot()
+    ax.plot(reference.x, reference.y, "--", color=reference.color, label=reference.label)
+    ax.plot(reference.x[:1], reference.y[:1], "o", color=reference.color, label="start")
+    for series in paths:
+        ax.plot(series.x, series.y, "-", color=series.color, label=series.label, linewidth=1.1)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.grid(alpha=0.3)
     return _save(fig, path)

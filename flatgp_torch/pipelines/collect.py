@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,15 @@ from flatgp_torch.estimation import FlatEstimate, rts_smooth
 from flatgp_torch.pipelines.components import Components, reference_from_config
 from flatgp_torch.simulation import simulate
 
-__all__ = ["TARGETS", "collect_training_data", "estimation_rmse", "with_targets"]
+__all__ = [
+    "TARGETS",
+    "collect_split",
+    "collect_training_data",
+    "estimation_rmse",
+    "split_indices",
+    "subset",
+    "with_targets",
+]
 
 #: The training sets of ``training.targets``: the estimates, or the simulator's truth.
 TARGETS = ("ekf", "exact")
@@ -209,3 +218,47 @@ def with_targets(data: TrainingData, targets: str) -> TrainingData:
     if targets == "ekf":
         return dataclasses.replace(data, provenance=provenance)
     return dataclasses.replace(data, z=data.z_true, v=data.v_true, provenance=provenance)
+
+
+def split_indices(
+    available: int, num_train: int, num_held_out: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Training and held-out indices of ``range(available)`` time-ordered samples.
+
+    The held-out indices are the last ``num_held_out``; the ``num_train`` training indices are
+    evenly spaced over the ones before them (first and last included), both sorted.
+    """
+    if not 1 <= num_held_out <= available - 2:
+        raise ValueError(f"num_held_out must be in [1, {available - 2}], got {num_held_out}")
+    before = available - num_held_out
+    if not 2 <= num_train <= before:
+        raise ValueError(f"num_train must be in [2, {before}], got {num_train}")
+    return evenly_spaced_indices(before, num_train), np.arange(before, available)
+
+
+def _subset(data: TrainingData, index: np.ndarray) -> TrainingData:
+    arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
+    return dataclasses.replace(data, **arrays)
+
+
+def subset(data: TrainingData, index: np.ndarray) -> TrainingData:
+    """The samples ``index`` of ``data`` (rmse and provenance kept)."""
+    arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
+    return dataclasses.replace(data, **arrays)
+
+
+def collect_split(
+    components: Components, config_hash: object, dataset: Path, estimate: bool = True
+) -> tuple[TrainingData, TrainingData, TrainingData]:
+    """The training run (:func:`collect_training_data`), its training subset (saved to
+    ``dataset``) and its held-out block (:func:`split_indices` of the ``training`` section)."""
+    training = components.config.training
+    full = collect_training_data(
+        components, metadata={"config_hash": config_hash}, estimate=estimate
+    )
+    train_index, held_out_index = split_indices(
+        full.num_points, training.num_points, training.num_held_out
+    )
+    data = subset(full, train_index)
+    data.save(dataset)
+    return full, data, subset(full, held_out_index)

@@ -212,7 +212,9 @@ def _check_references(config: ExperimentConfig, plant: FlatSystem) -> None:
     """Every reference builds and has one axis per flat output of the plant."""
     found = [(config.training.reference, "training.reference")]
     for index, scenario in enumerate(config.evaluation.scenarios):
-        found += [(reference, f"evaluation.scenarios.{index}") for reference in scenario.references()]
+        found += [
+            (reference, f"evaluation.scenarios.{index}") for reference in scenario.references()
+        ]
     for spec, key in found:
         axes = reference_from_config(spec, key).num_outputs
         if axes != plant.num_outputs:

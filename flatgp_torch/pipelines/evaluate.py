@@ -64,6 +64,8 @@ from flatgp_torch.pipelines.memory import (
     diagnostics_bytes,
     estimate_memory,
 )
+from flatgp_torch.pipelines.multi_output_summary import output_name
+from flatgp_torch.pipelines.posterior_check import evaluation_reference_spec
 from flatgp_torch.pipelines.provenance import experiment_metadata
 from flatgp_torch.pipelines.rollout_tasks import (
     BATCH_SIZE,
@@ -248,10 +250,9 @@ def prepare_evaluation(
 
 def _first_step_diagnostics(components: Components, index: int, posterior: Any) -> dict[str, Any]:
     """The diagnostics of controller ``index`` at ``t = 0`` on the reference's own state."""
-    scenario = components.config.evaluation.scenarios[0]
-    spec = {"kind": scenario.kind, "amplitude": scenario.amplitude, "omega": scenario.omegas[0]}
+    spec = evaluation_reference_spec(components.config)
     reference = reference_from_config(spec, "evaluation.scenarios.0")
-    z_ref, _ = reference.flat(0.0, components.flat_order)
+    z_ref, _ = reference.flat(0.0, components.flat_orders)
     _, diagnostics = components.controller(index, posterior, None).compute(0.0, z_ref, reference)
     return dict(diagnostics)
 
@@ -299,6 +300,7 @@ def rollout_specs(
                                     yield RolloutSpec(
                                         index, bounds, scenario.kind, scenario.amplitude,
                                         omega, feedback, seed, training_seed, point_index, swept,
+                                        scenario.amplitudes, scenario.omega_ratios,
                                     )  # fmt: skip
 
 
@@ -364,6 +366,14 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "bound_coverage": bounds,
         "warnings": evaluation_warnings(config, setup.components, setup.training_summary),
     }
+    if setup.components.multivariable:
+        plant = setup.components.plant
+        context_section["multi_output"] = {
+            "flat_outputs": [output_name(config.system.name, i) for i in range(plant.num_outputs)],
+            "num_inputs": plant.num_inputs,
+            "controller_names": {entry.label: entry.name for entry in config.controllers},
+            "state_constraints": [entry.mapping() for entry in config.state_constraints],
+        }
     print("evaluate: writing results, report and figures", file=sys.stderr)
     with run.stage("report"):
         report.write_results(run.path, rows)

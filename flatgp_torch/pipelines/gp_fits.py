@@ -27,14 +27,14 @@ from flatgp_torch.pipelines.components import Components
 __all__ = [
     "block_kernel",
     "check_multi_output_gp",
-    "fit_multi_output_forward",
-    "multi_output_fit_summary",
-    "output_mean",
     "fit_forward",
     "fit_inverse",
+    "fit_multi_output_forward",
     "fit_summary",
     "fit_with_config",
     "hyperparameters",
+    "multi_output_fit_summary",
+    "output_mean",
 ]
 
 

@@ -31,17 +31,20 @@ import numpy as np
 
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig, from_dict, to_dict
+from flatgp_torch.config_schema import InputBounds
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.control.controllers import Controller
 from flatgp_torch.gp.inverse_posterior import InversePosterior
 from flatgp_torch.gp.posterior import AffinePosterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
+from flatgp_torch.pipelines.row_metrics import decision_fields, error_fields, multi_output_fields
 from flatgp_torch.pipelines.run_posteriors import (
     PanelModels,
     load_inverse_posterior,
     load_run_posterior,
 )
 from flatgp_torch.report.calibration import Calibration, calibration
+from flatgp_torch.schema import to_data
 from flatgp_torch.simulation import Rollout, simulate_batch
 
 __all__ = [
@@ -55,6 +58,8 @@ __all__ = [
     "batches",
     "bound_coverage",
     "initial_states",
+    "multi_output_row",
+    "plane_trace",
     "rollout_row",
     "run_batch",
     "trace",
@@ -69,10 +74,12 @@ SLACK_CONTROLLERS = ("socp",)
 
 @dataclass(frozen=True)
 class RolloutSpec:
-    """One cell of the evaluation grid (``sweep``: the swept keys and values of its point)."""
+    """One cell of the evaluation grid (``sweep``: the swept keys and values of its point;
+    ``amplitudes``/``omega_ratios``: those of a plane reference, see
+    :class:`~flatgp_torch.config_plant.ReferenceConfig`)."""
 
     controller_index: int
-    bounds: tuple[float, float] | None
+    bounds: InputBounds
     kind: str
     amplitude: float
     omega: float
@@ -81,6 +88,15 @@ class RolloutSpec:
     training_seed: int | None = None
     point: int = 0
     sweep: tuple[tuple[str, Any], ...] = ()
+    amplitudes: tuple[float, ...] | None = None
+    omega_ratios: tuple[float, ...] | None = None
+
+    def reference_spec(self) -> dict[str, Any]:
+        """The reference as :func:`~flatgp_torch.pipelines.components.reference_from_config`
+        reads it."""
+        spec = {"kind": self.kind, "amplitude": self.amplitude, "omega": self.omega}
+        plane = {"amplitudes": self.amplitudes, "omega_ratios": self.omega_ratios}
+        return {**spec, **{key: value for key, value in plane.items() if value is not None}}
 
 
 @dataclass(frozen=True)
@@ -190,10 +206,8 @@ def rollout_row(
     only) is the share of steps with a positive CLF slack :math:`d`.
     """
     error = rollout.z_true[:, 0] - rollout.z_ref[:, 0]
-    times = np.asarray(rollout.diagnostics["solve_time_s"], dtype=np.float64)
     delta_u = np.diff(rollout.u)
     u_min, u_max = spec.bounds if spec.bounds is not None else (None, None)
-    slack = np.asarray(rollout.diagnostics["slack"], dtype=np.float64) if has_slack else None
     return {
         "controller": label,
         "constrained": spec.bounds is not None,
@@ -203,22 +217,61 @@ def rollout_row(
         "amplitude": spec.amplitude,
         "seed": spec.seed,
         "state_feedback": spec.state_feedback,
-        "mean_abs_error": float(np.mean(np.abs(error))),
-        "rms_error": float(np.sqrt(np.mean(error**2))),
-        "max_abs_error": float(np.max(np.abs(error))),
-        "step_time_median_s": float(np.median(times)),
-        "step_time_mean_s": float(np.mean(times)),
-        "step_time_std_s": float(np.std(times)),
-        "step_time_p99_s": float(np.percentile(times, 99)),
-        "fallbacks": int(np.sum(rollout.diagnostics["fallback"].astype(bool))),
-        "clf_condition_rate": float(np.mean(rollout.clf_condition)),
-        "saturation_rate": float(np.mean(rollout.diagnostics["saturated"].astype(bool))),
+        **error_fields(np.abs(error)),
+        **decision_fields(rollout, has_slack),
         "training_seed": spec.training_seed,
         "sweep": dict(spec.sweep) if spec.sweep else None,
-        "slack_active_rate": float(np.mean(slack > 0.0)) if slack is not None else None,
         "total_variation_u": float(np.sum(np.abs(delta_u))),
         "rms_delta_u": float(np.sqrt(np.mean(delta_u**2))) if delta_u.size else 0.0,
     }
+
+
+def multi_output_row(
+    label: str,
+    spec: RolloutSpec,
+    rollout: Rollout,
+    components: Components,
+    has_slack: bool = False,
+) -> dict[str, Any]:
+    """The result row of a rollout of a plant with several flat outputs or inputs
+    (:func:`~flatgp_torch.pipelines.row_metrics.multi_output_fields`)."""
+    constraints = [(entry.a, entry.b) for entry in components.config.state_constraints]
+    return {
+        "controller": label,
+        "constrained": spec.bounds is not None,
+        "u_min": None,
+        "u_max": None,
+        "omega": spec.omega,
+        "amplitude": spec.amplitude,
+        "seed": spec.seed,
+        "state_feedback": spec.state_feedback,
+        **decision_fields(rollout, has_slack),
+        "training_seed": spec.training_seed,
+        "sweep": dict(spec.sweep) if spec.sweep else None,
+        "reference": spec.kind,
+        "input_bounds": None if spec.bounds is None else [to_data(b) for b in spec.bounds],
+        **multi_output_fields(rollout, components.plant.output_indices, spec.bounds, constraints),
+    }
+
+
+def plane_trace(label: str, spec: RolloutSpec, rollout: Rollout, components: Components) -> Any:
+    """The plotted time series of a multi-output rollout (copies)."""
+    index = list(components.plant.output_indices)
+    return report.PlaneTrace(
+        controller=label,
+        reference=spec.kind,
+        omega=spec.omega,
+        amplitude=spec.amplitude,
+        seed=spec.seed,
+        state_feedback=spec.state_feedback,
+        t=rollout.t.copy(),
+        y=rollout.z_true[:, index].copy(),
+        y_ref=rollout.z_ref[:, index].copy(),
+        u=np.asarray(rollout.u, dtype=np.float64).reshape(rollout.t.size, -1).copy(),
+        input_bounds=spec.bounds,
+        training_seed=spec.training_seed,
+        sweep=dict(spec.sweep) if spec.sweep else None,
+    )
 
 
 def trace(label: str, spec: RolloutSpec, rollout: Rollout) -> report.Trace:
@@ -260,7 +313,7 @@ def initial_states(
     n = components.flat_order
     states = []
     for reference, seed in zip(references, seeds, strict=True):
-        z_ref, _ = reference.flat(0.0, n)
+        z_ref, _ = reference.flat(0.0, components.flat_orders)
         offset = np.random.default_rng((seed, INITIAL_STATE_STREAM)).normal(size=n)
         z0 = np.asarray(z_ref, dtype=np.float64) + np.asarray(std) * offset
         states.append(components.plant.flat_to_state(z0))
@@ -306,12 +359,7 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
             for s in specs
         ]
     )
-    references = [
-        reference_from_config(
-            {"kind": s.kind, "amplitude": s.amplitude, "omega": s.omega}, "evaluation.scenarios"
-        )
-        for s in specs
-    ]
+    references = [reference_from_config(s.reference_spec(), "evaluation.scenarios") for s in specs]
     rollouts = simulate_batch(
         components.plant,
         bank,
@@ -330,10 +378,17 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
     for spec, rollout, controller in zip(specs, rollouts, bank.controllers, strict=True):
         entry = config.controllers[spec.controller_index]
         mean, var = posterior.predict(rollout.z_true, rollout.u)
+        has_slack = entry.name in SLACK_CONTROLLERS
+        if components.multivariable:
+            row = multi_output_row(entry.label, spec, rollout, components, has_slack)
+            plotted = plane_trace(entry.label, spec, rollout, components)
+        else:
+            row = rollout_row(entry.label, spec, rollout, has_slack)
+            plotted = trace(entry.label, spec, rollout)
         outcomes.append(
             RolloutOutcome(
-                rollout_row(entry.label, spec, rollout, entry.name in SLACK_CONTROLLERS),
-                trace(entry.label, spec, rollout),
+                row,
+                plotted,
                 calibration(mean, np.sqrt(var), rollout.v_true),
                 bound_coverage(rollout),
                 getattr(controller, "probability", None),

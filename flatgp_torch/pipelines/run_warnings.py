@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from flatgp_torch.config import ExperimentConfig
+from flatgp_torch.config_schema import InputBounds, is_per_channel
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.pipelines.components import Components, reference_from_config
 from flatgp_torch.references import Reference
@@ -103,17 +104,18 @@ def reference_feasibility_warnings(
     *,
     duration: float,
     dt: float,
-    input_bounds: tuple[tuple[float, float] | None, ...] = (None,),
+    input_bounds: tuple[InputBounds, ...] = (None,),
 ) -> list[str]:
     """Warnings for a reference that leaves ``plant``'s feasible set or needs an input beyond a
     bound (see the module docstring); ``key`` names the reference in the message."""
     t = np.arange(round(duration / dt) + 1) * dt
-    z_ref, v_ref = reference.flat(t, plant.flat_order)
+    orders = plant.flat_orders if plant.num_outputs > 1 else plant.flat_order
+    z_ref, v_ref = reference.flat(t, orders)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         z_back = plant.state_to_flat(plant.flat_to_state(z_ref))
-        u_ref = np.asarray(plant.inverse(z_ref, v_ref), dtype=np.float64)
+        u_ref = np.asarray(plant.inverse(z_ref, v_ref), dtype=np.float64).reshape(t.size, -1)
     round_trip = np.all(np.abs(z_back - z_ref) <= FLAT_MAP_RTOL * (1.0 + np.abs(z_ref)), axis=-1)
-    feasible = round_trip & np.isfinite(u_ref)
+    feasible = round_trip & np.all(np.isfinite(u_ref), axis=-1)
     if not np.all(feasible):
         first = float(t[np.argmin(feasible)])
         return [
@@ -121,14 +123,20 @@ def reference_feasibility_warnings(
             f" state on {np.mean(~feasible):.1%} of the run (first at t = {first:g} s)"
         ]
     found = []
-    peak = float(np.max(np.abs(u_ref)))
     for bounds in input_bounds:
         if bounds is None:
             continue
-        outside = (u_ref < bounds[0]) | (u_ref > bounds[1])
-        if np.any(outside):
-            found.append(
-                f"{key}: tracking it exactly needs u up to {peak:.4g} in magnitude, outside the"
-                f" input bound [{bounds[0]:g}, {bounds[1]:g}] on {np.mean(outside):.1%} of the run"
-            )
+        channels = enumerate(bounds) if is_per_channel(bounds) else [(0, bounds)]
+        for j, channel in channels:
+            if channel is None:
+                continue
+            name = f"u{j + 1}" if is_per_channel(bounds) else "u"
+            peak = float(np.max(np.abs(u_ref[:, j])))
+            outside = (u_ref[:, j] < channel[0]) | (u_ref[:, j] > channel[1])
+            if np.any(outside):
+                found.append(
+                    f"{key}: tracking it exactly needs {name} up to {peak:.4g} in magnitude,"
+                    f" outside the input bound [{channel[0]:g}, {channel[1]:g}] on"
+                    f" {np.mean(outside):.1%} of the run"
+                )
     return found

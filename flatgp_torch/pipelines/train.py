@@ -45,7 +45,6 @@ both sets).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from dataclasses import dataclass
@@ -57,15 +56,28 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from flatgp_torch.config import ExperimentConfig, from_dict
-from flatgp_torch.data import TrainingData, evenly_spaced_indices
+from flatgp_torch.data import TrainingData
 from flatgp_torch.execution import run_tasks
 from flatgp_torch.figures import BandPanel, Line, band_panels, line_plot
 from flatgp_torch.gp.inverse_posterior_file import write_inverse_posterior_file
-from flatgp_torch.gp.posterior import load_posterior
-from flatgp_torch.pipelines.collect import collect_training_data, with_targets
+from flatgp_torch.pipelines.collect import collect_split, split_indices, with_targets
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
-from flatgp_torch.pipelines.gp_fits import fit_forward, fit_inverse, fit_summary, hyperparameters
+from flatgp_torch.pipelines.gp_fits import (
+    check_multi_output_gp,
+    fit_forward,
+    fit_inverse,
+    fit_multi_output_forward,
+    fit_summary,
+    hyperparameters,
+    multi_output_fit_summary,
+)
 from flatgp_torch.pipelines.inverse_check import inverse_check, robust_settings
+from flatgp_torch.pipelines.multi_output_summary import (
+    check_outputs,
+    output_name,
+    pooled_check,
+    training_figures,
+)
 from flatgp_torch.pipelines.posterior_check import (
     PosteriorCheck,
     checked_beta_half,
@@ -75,6 +87,7 @@ from flatgp_torch.pipelines.posterior_check import (
 from flatgp_torch.pipelines.rollout_tasks import config_json
 from flatgp_torch.pipelines.run_posteriors import (
     load_inverse_posterior,
+    load_run_posterior,
     posterior_manifest,
     posterior_metadata,
     uses_inverse_gp,
@@ -114,29 +127,11 @@ class TrainingSetup:
 def prepare_training(config: ExperimentConfig) -> TrainingSetup:
     """Build and cross-check everything the run needs (raises ConfigError, writes nothing)."""
     components = build_components(config)
-    robust_settings(config)  # the inverse GP's check uses the robust LQR's settings
+    if components.plant.num_outputs > 1:
+        check_multi_output_gp(config.gp)
+    else:
+        robust_settings(config)  # the inverse GP's check uses the robust LQR's settings
     return TrainingSetup(components)
-
-
-def split_indices(
-    available: int, num_train: int, num_held_out: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Training and held-out indices of ``range(available)`` time-ordered samples.
-
-    The held-out indices are the last ``num_held_out``; the ``num_train`` training indices are
-    evenly spaced over the ones before them (first and last included), both sorted.
-    """
-    if not 1 <= num_held_out <= available - 2:
-        raise ValueError(f"num_held_out must be in [1, {available - 2}], got {num_held_out}")
-    before = available - num_held_out
-    if not 2 <= num_train <= before:
-        raise ValueError(f"num_train must be in [2, {before}], got {num_train}")
-    return evenly_spaced_indices(before, num_train), np.arange(before, available)
-
-
-def _subset(data: TrainingData, index: np.ndarray) -> TrainingData:
-    arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
-    return dataclasses.replace(data, **arrays)
 
 
 def run_training(setup: TrainingSetup, run: RunDirectory) -> dict[str, Any]:
@@ -187,20 +182,16 @@ def _train_seed(
 def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> dict[str, Any]:
     """Train the posterior of ``training.seed`` into ``run``; return (and write) its summary."""
     components = setup.components
+    if components.plant.num_outputs > 1:
+        return _train_multi_output(setup, run)
     config = components.config
     training = config.training
     targets = training.targets
     inverse_needed = uses_inverse_gp(config)
     with run.stage("collect"):
-        full = collect_training_data(
-            components, metadata={"config_hash": run.manifest.get("config_hash")}
+        full, data, held_out = collect_split(
+            components, run.manifest.get("config_hash"), run.file(DATASET_FILE)
         )
-        train_index, held_out_index = split_indices(
-            full.num_points, training.num_points, training.num_held_out
-        )
-        data = _subset(full, train_index)
-        held_out = _subset(full, held_out_index)
-        data.save(run.file(DATASET_FILE))
     fitted: dict[str, tuple[Any, Any, Any]] = {}
     with run.stage("fit"):
         for name in targets:
@@ -234,7 +225,7 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
         by_targets: dict[str, dict[str, Any]] = {}
         all_checks: dict[str, dict[str, PosteriorCheck]] = {}
         for name in targets:
-            posterior = load_posterior(run.file(manifest[name]["forward"]))
+            posterior = load_run_posterior(run.file(manifest[name]["forward"]))
             beta_half = checked_beta_half(config, posterior, with_targets(held_out, name))
             checks = {
                 key: PosteriorCheck.of(posterior, components.nominal, *arrays, beta_half)
@@ -290,6 +281,104 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
         ]
     with run.stage("figures"):
         _figures(run, full, all_checks[targets[0]])
+    summary["wall_times_s"] = {key: round(value, 3) for key, value in run.timings.items()}
+    run.write_json(SUMMARY_FILE, summary)
+    _print_summary(run, summary)
+    return summary
+
+
+def _train_multi_output(setup: TrainingSetup, run: RunDirectory | SeedRun) -> dict[str, Any]:
+    """:func:`train_one_posterior` of a plant with several flat outputs: one GP per output in
+    one batched fit per targets entry, one posterior file each, the checks per output
+    (:mod:`~flatgp_torch.pipelines.multi_output_summary`). The EKF pass runs only for ``ekf``
+    targets."""
+    components = setup.components
+    config = components.config
+    training = config.training
+    targets = training.targets
+    names = [output_name(config.system.name, i) for i in range(components.plant.num_outputs)]
+    with run.stage("collect"):
+        full, data, held_out = collect_split(
+            components,
+            run.manifest.get("config_hash"),
+            run.file(DATASET_FILE),
+            estimate="ekf" in targets,
+        )
+    with run.stage("fit"):
+        fits = {name: fit_multi_output_forward(components, with_targets(data, name))
+                for name in targets}  # fmt: skip
+    manifest = posterior_manifest(targets, False)
+    with run.stage("export"):
+        from flatgp_torch.gp.export import export_posterior
+
+        for name, fit in fits.items():
+            export_posterior(
+                list(fit.models),
+                run.file(manifest[name]["forward"]),
+                max_cholesky_size=config.gp.max_cholesky_size,
+                metadata=posterior_metadata(components, run.manifest.get("config_hash"), name),
+            )
+    with run.stage("validate"), threadpool_limits(limits=1):
+        rollout = evaluation_reference_rollout(components)
+        samples = {
+            "held_out": (held_out.t, held_out.z_true, held_out.u, held_out.v_true),
+            "evaluation_reference": (rollout.t, rollout.z_true, rollout.u, rollout.v_true),
+        }
+        beta_half = checked_beta_half(config, None, held_out)
+        by_targets: dict[str, dict[str, Any]] = {}
+        checks = {}
+        for name in targets:
+            posterior = load_run_posterior(run.file(manifest[name]["forward"]))
+            checks[name] = check_outputs(components, posterior, samples, beta_half)
+            by_targets[name] = {
+                "files": manifest[name],
+                "beta_half": beta_half,
+                **{key: pooled_check(found, names) for key, found in checks[name].items()},
+                "fit": multi_output_fit_summary(fits[name]),
+                "hyperparameters": dict(
+                    zip(names, (hyperparameters(m) for m in fits[name].models), strict=True)
+                ),
+            }
+        main = by_targets[targets[0]]
+        estimated = "ekf" in targets
+        summary = {
+            "seed": training.seed,
+            "num_train": data.num_points,
+            "flat_outputs": names,
+            "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
+            "estimation_rmse": full.rmse if estimated else None,
+            "beta_half": beta_half,
+            "beta_half_source": "config",
+            "targets": targets[0],
+            "held_out": main["held_out"],
+            "evaluation_reference": {
+                "reference": evaluation_reference_spec(config),
+                **main["evaluation_reference"],
+            },
+            "fit": main["fit"],
+            "hyperparameters": main["hyperparameters"],
+            "posteriors": manifest,
+            "by_targets": {name: by_targets[name] for name in targets[1:]},
+            "warnings": [
+                *reference_feasibility_warnings(
+                    "training.reference",
+                    reference_from_config(training.reference, "training.reference"),
+                    components.plant,
+                    duration=training.duration,
+                    dt=training.control_dt,
+                ),
+                *posterior_check_warnings(
+                    {
+                        f"{key}, output {name}": main[key]["outputs"][name]
+                        for key in samples
+                        for name in names
+                    },
+                    beta_half,
+                ),
+            ],
+        }
+    with run.stage("figures"):
+        training_figures(run, full, checks[targets[0]], names, _CHECK_TITLES)
     summary["wall_times_s"] = {key: round(value, 3) for key, value in run.timings.items()}
     run.write_json(SUMMARY_FILE, summary)
     _print_summary(run, summary)

@@ -41,6 +41,7 @@ from flatgp_torch.report.labels import (
     scenario_text,
 )
 from flatgp_torch.report.markdown import table as markdown_table
+from flatgp_torch.report.plane import PlaneTrace, write_plane_report
 from flatgp_torch.report.results import (
     STATE_FEEDBACK,
     Bounds,
@@ -353,7 +354,9 @@ def _trace_section(traces: Sequence[Trace], feedback: str, figures_dir: Path) ->
     ]
 
 
-def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: dict) -> Path:
+def write_report(
+    run_dir: Path, rows: list[dict], traces: list[Trace] | list[PlaneTrace], context: dict
+) -> Path:
     """Write ``run_dir/report.md`` and ``run_dir/figures/*.png``; return the report's path.
 
     The report holds, per state-feedback setting present in ``rows``: Figure 2 (a) and (b) as
@@ -364,13 +367,22 @@ def write_report(run_dir: Path, rows: list[dict], traces: list[Trace], context: 
     the guarantee checks, and tracking / input plots of ``traces`` (lowest seed per controller
     and scenario). ``context`` (run metadata; ``context["training"]`` a training summary with
     held-out bound coverage; ``context["warnings"]`` lines shown first) is rendered as far as it goes. Every file is written atomically,
-    the figures before the report.
+    the figures before the report. Rows of several flat outputs (all with a ``reference``)
+    and their :class:`~flatgp_torch.report.plane.PlaneTrace` s get the report of
+    :mod:`flatgp_torch.report.plane` instead.
     """
     clean = validate_rows(rows)
     if not clean:
         raise ValueError("rows: no result rows to report")
     if not isinstance(context, Mapping):
         raise TypeError(f"context: expected a dict, got {type(context).__name__}")
+    if all(row["reference"] is not None for row in clean):
+        for index, trace in enumerate(traces):
+            if not isinstance(trace, PlaneTrace):
+                raise TypeError(
+                    f"traces[{index}]: expected a PlaneTrace, got {type(trace).__name__}"
+                )
+        return write_plane_report(run_dir, clean, traces, context)
     for index, trace in enumerate(traces):
         if not isinstance(trace, Trace):
             raise TypeError(f"traces[{index}]: expected a Trace, got {type(trace).__name__}")

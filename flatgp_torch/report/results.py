@@ -10,6 +10,12 @@ state, the paper's setting). A row is built and validated once, by :func:`make_r
 Schema 2 adds the optional fields ``training_seed``, ``sweep`` (mapping of swept config keys to
 their values), ``slack_active_rate``, ``total_variation_u`` and ``rms_delta_u`` to the fields
 of schema 1, which :func:`read_results` still reads (the new fields are then ``None``).
+
+A plant with several flat outputs or inputs (the planar quadrotor) fills the optional
+multi-output fields as well (``None`` on single-output rows): the reference kind, the
+per-input bound setting, per-output tracking errors, per-input statistics and the violation
+rate of each flat-state chance constraint; its ``*_error`` fields are then those of the
+Euclidean error :math:`\|y_t - y^{ref}_t\|_2` (for one output exactly :math:`|y_t - y^{ref}_t|`).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ __all__ = [
     "ROW_KEYS",
     "STATE_FEEDBACK",
     "Bounds",
+    "ChannelBounds",
     "ResultRow",
     "Scenario",
     "check_bounds",
@@ -49,9 +56,13 @@ READABLE_SCHEMAS = (1, 2)
 STATE_FEEDBACK = ("ekf", "true")
 
 Bounds = tuple[float | None, float | None]  # (u_min, u_max); None: no bound on that side
+#: Per-input bounds of a multi-input row: one ``(u_min, u_max)`` or ``None`` (unbounded) per input.
+ChannelBounds = tuple[tuple[float, float] | None, ...]
 Scenario = tuple[float, float]  # (amplitude, omega) of the reference
 
 _RATE = check("in [0, 1]", lambda value: 0.0 <= value <= 1.0)
+_RATES = check("a list of values in [0, 1]", lambda v: all(0.0 <= x <= 1.0 for x in v))
+_NON_NEGATIVES = check("a list of values >= 0", lambda v: all(x >= 0.0 for x in v))
 
 
 def check_bounds(where: str, constrained: bool, u_min: float | None, u_max: float | None) -> None:
@@ -88,6 +99,15 @@ class ResultRow:
         slack_active_rate: share of steps with a positive CLF slack (schema 2).
         total_variation_u: :math:`\sum_k |u_{k+1} - u_k|` (schema 2).
         rms_delta_u: :math:`\sqrt{\mathrm{mean}_k (u_{k+1} - u_k)^2}` (schema 2).
+        reference: the reference kind (multi-output rows).
+        input_bounds: per-input bounds of a constrained multi-input row (``u_min``/``u_max``
+            are then ``None``).
+        output_mean_abs_errors, output_rms_errors, output_max_abs_errors: of each flat output.
+        input_mean_abs, input_max_abs: :math:`|u_j|` per input; input_saturation_rates: share
+            of steps with input :math:`j` on one of its bounds; input_total_variation:
+            :math:`\sum_k |u_{j,k+1} - u_{j,k}|` per input.
+        constraint_violation_rates: per ``state_constraints`` entry, the share of control
+            steps at which the true flat state violated :math:`a^\top z \le b`.
     """
 
     controller: str
@@ -113,9 +133,30 @@ class ResultRow:
     slack_active_rate: float | None = field(default=None, metadata=_RATE)
     total_variation_u: float | None = field(default=None, metadata=NON_NEGATIVE)
     rms_delta_u: float | None = field(default=None, metadata=NON_NEGATIVE)
+    reference: str | None = None
+    input_bounds: ChannelBounds | None = None
+    output_mean_abs_errors: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
+    output_rms_errors: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
+    output_max_abs_errors: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
+    input_mean_abs: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
+    input_max_abs: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
+    input_saturation_rates: tuple[float, ...] | None = field(default=None, metadata=_RATES)
+    input_total_variation: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
+    constraint_violation_rates: tuple[float, ...] | None = field(default=None, metadata=_RATES)
 
     def __post_init__(self) -> None:
-        check_bounds("", self.constrained, self.u_min, self.u_max)
+        if self.input_bounds is None:
+            check_bounds("", self.constrained, self.u_min, self.u_max)
+            return
+        if self.u_min is not None or self.u_max is not None or not self.constrained:
+            raise SchemaError(
+                "input_bounds", "a per-input row is constrained and has u_min = u_max = None"
+            )
+        if all(channel is None for channel in self.input_bounds):
+            raise SchemaError("input_bounds", "every channel is None: the row is unconstrained")
+        for index, channel in enumerate(self.input_bounds):
+            if channel is not None and not channel[0] < channel[1]:
+                raise SchemaError(f"input_bounds.{index}", f"{list(channel)}: needs u_min < u_max")
 
     @property
     def bounds(self) -> Bounds | None:
@@ -164,7 +205,15 @@ def parse_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[ResultR
     for index, raw in enumerate(rows):
         row = make_row(raw, f"rows.{index}") if not isinstance(raw, ResultRow) else raw
         sweep = json.dumps(dict(row.sweep), sort_keys=True) if row.sweep is not None else None
-        identity = (*row.scenario, row.controller, row.seed, row.training_seed, sweep)
+        identity = (
+            *row.scenario,
+            row.reference,
+            row.input_bounds,
+            row.controller,
+            row.seed,
+            row.training_seed,
+            sweep,
+        )
         if identity in seen:
             raise SchemaError(
                 f"rows.{index}",
@@ -185,7 +234,7 @@ def _csv_cell(value: object) -> str:
         return ""
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, Mapping):
+    if isinstance(value, (Mapping, list)):
         return json.dumps(value, sort_keys=True)
     return repr(value) if isinstance(value, float) else str(value)
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from flatgp_torch.config import ExperimentConfig, load_config
+from flatgp_torch.config_plant import reference_arguments
 from flatgp_torch.references import make_reference
 from flatgp_torch.schema import to_data
 
@@ -90,7 +91,7 @@ def _max_sin_pitch(config: ExperimentConfig, spec: dict, duration: float) -> flo
     r"""max |sin theta| along a reference: T sin(theta) = y'' + gamma y' on the true plant."""
     params = config.system.true_params
     t = np.arange(0.0, duration + 1e-9, 1e-3)
-    derivatives = make_reference(spec).derivatives(t, 2)
+    derivatives = make_reference(reference_arguments(spec)).derivatives(t, 2)
     return float(
         np.max(np.abs(derivatives[:, 2] + params["drag"] * derivatives[:, 1]) / params["thrust"])
     )

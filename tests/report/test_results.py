@@ -105,12 +105,26 @@ def test_a_typed_row_is_validated_once_and_passes_through() -> None:
     assert results.validate_rows([row]) == [{**make_row(seed=3, omega=0.9), **NEW_FIELDS}]
 
 
+#: The optional multi-output fields, ``None`` on a single-output row.
+MULTI_OUTPUT_FIELDS = {
+    "reference": None,
+    "input_bounds": None,
+    "output_mean_abs_errors": None,
+    "output_rms_errors": None,
+    "output_max_abs_errors": None,
+    "input_mean_abs": None,
+    "input_max_abs": None,
+    "input_saturation_rates": None,
+    "input_total_variation": None,
+    "constraint_violation_rates": None,
+}
 NEW_FIELDS = {
     "training_seed": None,
     "sweep": None,
     "slack_active_rate": None,
     "total_variation_u": None,
     "rms_delta_u": None,
+    **MULTI_OUTPUT_FIELDS,
 }
 
 
