@@ -234,11 +234,13 @@ def fit_multi_output_forward(components: Components, data: TrainingData) -> Any:
 
 def multi_output_fit_summary(fit: Any) -> dict[str, Any]:
     """Per output: the final marginal log-likelihood per data point of every restart and the
-    restart kept; the batched chunks' sizes and wall time."""
+    restart kept; the number of (output, restart) problems, of batched chunks they were trained
+    in, and the wall time."""
     return {
         "final_mll_per_point": (-np.asarray(fit.final_loss)).tolist(),
         "best_restart": list(fit.best),
-        "batch_sizes": [size for record in fit.records for size in record.batch_sizes],
+        "problems": int(np.asarray(fit.final_loss).size),
+        "batched_chunks": len(fit.records),
         "optimizer": fit.records[0].optimizer,
         "jitter": max(float(record.jitter) for record in fit.records),
         "wall_time_s": round(sum(float(record.wall_time_s) for record in fit.records), 3),
