@@ -58,7 +58,7 @@ def test_plane_reference_arguments_follow_the_constructors() -> None:
 
 def test_the_figure_eights_z_axis_is_what_the_nyquist_check_reads() -> None:
     # omega = 200 rad/s is below pi / 0.01 = 314 rad/s, 2 omega on the z axis is not
-    with pytest.raises(ConfigError, match="evaluation.scenarios.0.omegas.0"):
+    with pytest.raises(ConfigError, match=r"evaluation\.scenarios\.0\.omegas\.0"):
         load_config(
             PLANAR,
             ["evaluation.scenarios=[{kind: figure_eight, amplitude: 0.1, omegas: [200.0]}]"],
