@@ -34,11 +34,7 @@ from flatgp_torch.schema import to_data, unknown_message
 from flatgp_torch.sensors import Sensor, make_sensor
 from flatgp_torch.systems import SYSTEMS, FlatSystem, make_system
 
-__all__ = ["SINGLE_INPUT_CONTROLLERS", "Components", "build_components", "reference_from_config"]
-
-#: Controllers whose error bound is scalar (one flat input, one input): refused for a plant with
-#: several inputs or flat outputs.
-SINGLE_INPUT_CONTROLLERS = ("robust_lqr", "robust_lqr_exact")
+__all__ = ["Components", "build_components", "reference_from_config"]
 
 T = TypeVar("T")
 
@@ -123,11 +119,13 @@ class Components:
 
     def controller(self, index: int, posterior: Posterior, input_bounds: InputBounds) -> Controller:
         """Controller ``controllers[index]`` of the config, for one input-bound setting; the
-        ``socp`` entries also get the ``state_constraints`` (when there are any)."""
+        ``socp`` entries also get the ``state_constraints`` (when there are any), one
+        ``evaluation.control_dt`` ahead."""
         entry = self.config.controllers[index]
-        extra = {}
+        extra: dict[str, Any] = {}
         if entry.name == "socp" and self.config.state_constraints:
             extra["state_constraints"] = self.state_constraints()
+            extra["control_dt"] = self.config.evaluation.control_dt
         return _keyed(
             f"controllers.{index}.params",
             lambda: make_controller(
@@ -190,7 +188,7 @@ def build_components(config: ExperimentConfig) -> Components:
             raise ConfigError(
                 f"controllers.{index}.name", f"unknown controller {entry.name!r} ({hint})"
             )
-        if multivariable and entry.name in SINGLE_INPUT_CONTROLLERS:
+        if multivariable and not CONTROLLERS[entry.name].multi_input:
             raise ConfigError(
                 f"controllers.{index}.name",
                 f"{entry.name} bounds one scalar flat input and is not defined for"

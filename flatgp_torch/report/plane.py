@@ -209,7 +209,7 @@ def _setting_tables(
     channels = len(next(iter(by_controller.values()))[0]["input_mean_abs"])
     lines += ["### Inputs per channel (mean over the scenarios)", ""]
     lines += table(
-        ["controller", "input", "mean |u|", "max |u|", "on a bound", "total variation"],
+        ["controller", "input", "mean abs(u)", "max abs(u)", "on a bound", "total variation"],
         [
             [c, f"u{j + 1}", f"{_mean_of(group, 'input_mean_abs', j):.4g}",
              f"{max(row['input_max_abs'][j] for row in group):.4g}",
