@@ -25,13 +25,13 @@ controllers:
   - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}   # the multi-input stability filter, fast path
   - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}}  # the same filter by cvxpy + Clarabel (reference path)
 state_constraints:
-  - {a: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], b: 0.55, epsilon: 0.05}  # a wall at x = 0.55 m (every reference stays within 0.5 m), held with 95%
+  - {a: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], b: 0.51, epsilon: 0.05}  # a wall at x = 0.51 m, 1 cm beyond the circle's and the figure eight's x = 0.5 m, held with 95%
 evaluation:
   scenarios:
     - {kind: circle, amplitude: 0.5, omegas: [0.5, 1.0]}          # radius 0.5 m at w [rad/s]
     - {kind: figure_eight, amplitude: 0.5, omegas: [0.5]}         # (0.5 sin w t, 0.5 sin 2 w t)
     - {kind: per_axis_t_sin, amplitude: 0.05, amplitudes: [0.05, 0.05], omegas: [0.5, 0.9]}  # y_i = 0.05 t sin(w t) on both axes
-  input_bounds: [null, [null, [-0.2617993877991494, 0.2617993877991494]]]  # none; pitch command within +-15 deg, thrust rate free
+  input_bounds: [null, [null, [-0.04, 0.04]]]  # none; pitch command within +-0.04 rad (2.3 deg: the circle at w = 1 needs 0.05), thrust rate free
   duration: 10.0                           # [s]
   control_dt: 0.01                         # [s]
   sim_dt: 0.002                            # [s]

@@ -112,7 +112,8 @@ def test_results_hold_every_multi_output_field(tiny_runs: tuple[Path, Path]) -> 
         assert row["max_abs_error"] >= max(row["output_max_abs_errors"]) - 1e-15
         assert row["constrained"] == (row["input_bounds"] is not None)
         if row["constrained"]:
-            assert row["input_bounds"][0] is None and row["input_max_abs"][1] <= 0.2618 + 1e-12
+            thrust_rate, pitch = row["input_bounds"]
+            assert thrust_rate is None and row["input_max_abs"][1] <= pitch[1] + 1e-12
     text = (evaluate / "report.md").read_text()
     assert "## Verdict: SOCP filter vs nominal LQR" in text
     assert text.count("![path](figures/path_") == 2  # one scenario per bound setting
