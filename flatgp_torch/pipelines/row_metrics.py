@@ -13,12 +13,14 @@ on the Euclidean error :math:`e_t = \|y_t - y^{ref}_t\|_2` of the flat outputs
 :math:`\sum_k |u_{j,k+1} - u_{j,k}|`, with ``total_variation_u`` :math:`= \sum_k \|\Delta u_k\|_1`
 and ``rms_delta_u`` :math:`= (\mathrm{mean}_k \|\Delta u_k\|_2^2)^{1/2}`; and per flat-state chance
 constraint :math:`a_j^\top z \le b_j` the share of control steps after the first at which the
-TRUE flat state violated it (the constraint holds one step ahead of each decision).
+TRUE flat state violated it (the constraint holds one step ahead of each decision), and for a
+filter that reports them (``chance_slacks``) the share of steps with a positive slack
+:math:`s_j` (the constraint could not be held with its probability under the GP).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,6 +28,7 @@ import numpy as np
 from flatgp_torch.simulation import Rollout
 
 __all__ = [
+    "chance_slack_rates",
     "decision_fields",
     "error_fields",
     "multi_output_fields",
@@ -74,6 +77,16 @@ def violation_rates(
     return [float(np.mean(later @ np.asarray(a, dtype=np.float64) > b)) for a, b in constraints]
 
 
+def chance_slack_rates(diagnostics: Mapping[str, np.ndarray]) -> list[float] | None:
+    """Per chance constraint, the share of steps with a positive slack (``None``: the
+    controller reports no ``chance_slacks``)."""
+    slacks = diagnostics.get("chance_slacks")
+    if slacks is None or slacks.dtype == object:
+        return None
+    values = np.asarray(slacks, dtype=np.float64).reshape(slacks.shape[0], -1)
+    return np.mean(values > 0.0, axis=0).tolist()
+
+
 def multi_output_fields(
     rollout: Rollout,
     output_indices: Sequence[int],
@@ -101,4 +114,5 @@ def multi_output_fields(
         "total_variation_u": float(np.sum(np.abs(delta_u))),
         "rms_delta_u": float(np.sqrt(np.mean(np.sum(delta_u**2, axis=1)))) if delta_u.size else 0.0,
         "constraint_violation_rates": violation_rates(rollout.z_true, constraints) or None,
+        "constraint_slack_active_rates": chance_slack_rates(rollout.diagnostics),
     }

@@ -224,19 +224,29 @@ def _setting_tables(
             "### Flat-state chance constraints: violation rate on the true plant",
             "",
             "Share of control steps at which the true flat state violated a^T z <= b (mean "
-            "over the scenarios, and the worst scenario); the filter asks for at most epsilon.",
+            "over the scenarios, and the worst scenario); the filter asks for at most epsilon. "
+            "Slack active: share of steps on which the filter's chance slack was positive (it "
+            "could not hold the constraint with probability 1 - epsilon under the GP).",
             "",
         ]
-        lines += table(
-            ["controller", *(f"a = {list(k['a'])}, b = {k['b']:g}, epsilon = {k['epsilon']:g}"
-                             for k in constraints)],
-            [
-                [c, *(f"{100 * _mean_of(group, 'constraint_violation_rates', j):.2f}% (worst "
-                      f"{100 * max(r['constraint_violation_rates'][j] for r in group):.2f}%)"
-                      for j in range(len(constraints)))]
-                for c, group in by_controller.items()
-            ],
-        )  # fmt: skip
+        header = ["controller"]
+        for k in constraints:
+            name = f"a = {list(k['a'])}, b = {k['b']:g}, epsilon = {k['epsilon']:g}"
+            header += [f"violated: {name}", "slack active"]
+        body = []
+        for c, group in by_controller.items():
+            cells = [c]
+            for j in range(len(constraints)):
+                worst = max(r["constraint_violation_rates"][j] for r in group)
+                cells.append(
+                    f"{100 * _mean_of(group, 'constraint_violation_rates', j):.2f}% (worst"
+                    f" {100 * worst:.2f}%)"
+                )
+                slack = [r["constraint_slack_active_rates"] for r in group]
+                active = None if any(s is None for s in slack) else np.mean([s[j] for s in slack])
+                cells.append("—" if active is None else f"{100 * active:.1f}%")
+            body.append(cells)
+        lines += table(header, body)
     lines += ["### Guarantees and time per control step", ""]
     lines += table(
         ["controller", "CLF condition (mean)", "CLF condition (worst run)", "fallbacks",

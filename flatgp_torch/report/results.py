@@ -108,6 +108,8 @@ class ResultRow:
             :math:`\sum_k |u_{j,k+1} - u_{j,k}|` per input.
         constraint_violation_rates: per ``state_constraints`` entry, the share of control
             steps at which the true flat state violated :math:`a^\top z \le b`.
+        constraint_slack_active_rates: per entry, the share of steps with a positive chance
+            slack (filters with chance constraints).
     """
 
     controller: str
@@ -143,6 +145,7 @@ class ResultRow:
     input_saturation_rates: tuple[float, ...] | None = field(default=None, metadata=_RATES)
     input_total_variation: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVES)
     constraint_violation_rates: tuple[float, ...] | None = field(default=None, metadata=_RATES)
+    constraint_slack_active_rates: tuple[float, ...] | None = field(default=None, metadata=_RATES)
 
     def __post_init__(self) -> None:
         if self.input_bounds is None:

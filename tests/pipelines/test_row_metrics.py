@@ -18,7 +18,9 @@ def _rollout(seed: int = 0, steps: int = 40) -> SimpleNamespace:
         z_true=rng.normal(size=(steps, 6)),
         z_ref=rng.normal(size=(steps, 6)),
         u=np.clip(rng.normal(size=(steps, 2)), -0.5, 0.5),
-    )
+        diagnostics={"chance_slacks": np.column_stack([np.maximum(rng.normal(size=steps), 0.0),
+                                                       np.zeros(steps)])},
+    )  # fmt: skip
 
 
 def test_multi_output_fields_are_the_definitions() -> None:
@@ -58,14 +60,20 @@ def test_multi_output_fields_are_the_definitions() -> None:
             if sum(x * y for x, y in zip(a, rollout.z_true[k], strict=True)) > b
         )
         assert fields["constraint_violation_rates"][j] == violated / (steps - 1)
+    slacks = rollout.diagnostics["chance_slacks"]
+    expected = [sum(1 for k in range(steps) if slacks[k, j] > 0) / steps for j in range(2)]
+    assert fields["constraint_slack_active_rates"] == expected
     # the fields form a valid row
     make_row({**_base_row(), **fields, "reference": "circle", "input_bounds": [None, [-0.5, 0.5]],
               "constrained": True})  # fmt: skip
 
 
 def test_no_constraints_give_no_violation_rates() -> None:
-    fields = multi_output_fields(_rollout(1), (0, 3), None, [])
+    rollout = _rollout(1)
+    rollout.diagnostics = {"chance_slacks": np.full(rollout.t.size, None, dtype=object)}
+    fields = multi_output_fields(rollout, (0, 3), None, [])
     assert fields["constraint_violation_rates"] is None
+    assert fields["constraint_slack_active_rates"] is None
     assert fields["saturation_rate"] == 0.0
     assert violation_rates(np.zeros((3, 2)), [((1.0, 0.0), -1.0)]) == [1.0]
 

@@ -56,6 +56,9 @@ def _row(controller: str, scenario: tuple, bounds: list | None, seed: int) -> di
         "input_saturation_rates": [0.0, 0.1 if bounds else 0.0],
         "input_total_variation": [1.5 * scale, 0.5 * scale],
         "constraint_violation_rates": [0.01 * scale],
+        "constraint_slack_active_rates": [0.1 * (1 + seed)]
+        if CONTROLLERS[controller] == "socp"
+        else None,
     }
 
 
@@ -157,6 +160,9 @@ def test_tables_are_the_means_of_results_json(written: tuple[Path, list[dict], s
     ]
     assert float(shown.split("%")[0]) == pytest.approx(100 * np.mean(rates), abs=0.005)
     assert f"worst {100 * max(rates):.2f}%" in shown
+    assert _cells(constraints, "nominal_lqr")[2] == "—"
+    slack = [r["constraint_slack_active_rates"][0] for r in unbounded if r["controller"] == "socp"]
+    assert float(_cells(constraints, "socp")[2].rstrip("%")) == pytest.approx(100 * np.mean(slack))
 
 
 def test_verdict_compares_every_socp_entry_with_the_nominal_lqr(

@@ -117,6 +117,7 @@ MULTI_OUTPUT_FIELDS = {
     "input_saturation_rates": None,
     "input_total_variation": None,
     "constraint_violation_rates": None,
+    "constraint_slack_active_rates": None,
 }
 NEW_FIELDS = {
     "training_seed": None,
