@@ -7,17 +7,18 @@ system:
   true_params: {tau: 0.2, thrust_gain: 1.0, drag: 0.3}    # simulated plant: pitch time constant [s], thrust-rate gain, drag [1/s]
   nominal_params: {tau: 0.15, thrust_gain: 0.7, drag: 0.0}  # prior model: pitch loop too fast, thrust gain 30% low, no drag
 sensor: {kind: flat_state, indices: [0, 1, 2, 3, 4, 5], noise_std: [0.005, 0.01, 0.05, 0.005, 0.01, 0.05]}  # position, velocity, acceleration of both axes
+ekf: {process_noise: 100.0, smooth: true}  # white-noise intensity driving each flat input's derivative; RTS-smoothed training targets
 lqr:
   Q: [20.0, 15.0, 5.0, 20.0, 15.0, 5.0]    # diagonal state weight, the 1-D paper's weights on each axis (length n = 6)
   R: 0.1                                   # input weight of each flat input (x''', z''')
 training:
-  reference: {kind: per_axis_t_sin, amplitudes: [0.3, 0.2], omega: 1.0, omega_ratios: [1.0, 1.3]}  # y_i = A_i t sin(w r_i t): both axes excited at unrelated frequencies, thrust stays > 0
+  reference: {kind: per_axis_t_sin, amplitudes: [0.6, 0.4], omega: 1.0, omega_ratios: [1.0, 1.3]}  # y_i = A_i t sin(w r_i t): both axes excited at unrelated frequencies, thrust > 0, |pitch| < 25 deg
   duration: 6.25                           # [s]; the last held_out_fraction (1.25 s) is held out
   control_dt: 0.01                         # control and sensor period [s]
   sim_dt: 0.002                            # RK4 step of the plant [s]
   num_points: 250                          # GP training points per flat output
-  targets: [exact]                         # the simulator's true flat state and flat input (the vector-state EKF targets: ekf)
-gp: {optimizer: adam, iterations: 150, lr: 0.1, restarts: 2}  # one batched Adam fit of 2 outputs x 2 restarts
+  targets: [ekf, exact]                    # posteriors: EKF/RTS estimates of s = [z, v] (main), simulator truth
+gp: {optimizer: adam, iterations: 120, lr: 0.1, restarts: 2}  # per targets entry one batched Adam fit of 2 outputs x 2 restarts
 controllers:
   - {name: nominal_lqr}                    # feedback linearisation with the nominal model, LQR outer loop
   - {name: closed_form}                    # GP-mean feedback linearisation (least squares over u)
@@ -30,10 +31,11 @@ evaluation:
   scenarios:
     - {kind: circle, amplitude: 0.5, omegas: [0.5, 1.0]}          # radius 0.5 m at w [rad/s]
     - {kind: figure_eight, amplitude: 0.5, omegas: [0.5]}         # (0.5 sin w t, 0.5 sin 2 w t)
-    - {kind: per_axis_t_sin, amplitude: 0.05, amplitudes: [0.05, 0.05], omegas: [0.5, 0.9]}  # y_i = 0.05 t sin(w t) on both axes
-  input_bounds: [null, [null, [-0.04, 0.04]]]  # none; pitch command within +-0.04 rad (2.3 deg: the circle at w = 1 needs 0.05), thrust rate free
-  duration: 10.0                           # [s]
+    - {kind: per_axis_t_sin, amplitude: 0.05, amplitudes: [0.05, 0.05], omegas: [0.9]}  # y_i = 0.05 t sin(w t) on both axes
+  input_bounds: [null, [null, [-0.05, 0.05]]]  # none; pitch command within +-0.05 rad (2.9 deg, about what the circle at w = 1 needs), thrust rate free
+  duration: 8.0                            # [s]
   control_dt: 0.01                         # [s]
   sim_dt: 0.002                            # [s]
-  seeds: [0]                               # one noise seed (true-state feedback is noise-free)
-  state_feedback: ["true"]                 # the true flat state (the EKF panel needs the vector-state EKF)
+  seeds: [0]                               # one sensor-noise seed
+  state_feedback: [ekf, "true"]            # sensors and the vector-state EKF in the loop, and the true flat state
+execution: {workers: 2}                    # rollout batches on both cores

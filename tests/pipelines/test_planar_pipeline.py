@@ -22,7 +22,8 @@ from flatgp_torch.pipelines.gp_fits import fit_multi_output_forward
 from flatgp_torch.pipelines.run_posteriors import load_run_posterior
 
 PLANAR = Path(__file__).resolve().parents[2] / "configs" / "planar_quadrotor.yaml"
-#: Train on 1.5 s, 60 points, 10 Adam steps; evaluate 1.5 s of one circle, both bound settings.
+#: Train on 1.5 s, 60 points, 10 Adam steps; evaluate 1.5 s of one circle, both bound settings,
+#: one worker.
 TINY = [
     "training.duration=1.5",
     "training.num_points=60",
@@ -30,9 +31,11 @@ TINY = [
     "gp.restarts=1",
     "evaluation.duration=1.5",
     "evaluation.scenarios=[{kind: circle, amplitude: 0.5, omegas: [1.0]}]",
+    "execution.workers=1",
 ]
-#: Rows of the tiny grid: 5 controller entries x 2 bound settings x 1 scenario x 1 (true state).
-TINY_ROWS = 10
+#: Rows of the tiny grid: 5 controller entries x 2 bound settings x 1 scenario x 2 state-feedback
+#: settings (one EKF seed, one true-state run).
+TINY_ROWS = 20
 
 
 def _options(root: Path, overrides: list[str]) -> list[str]:
@@ -51,11 +54,18 @@ def tiny_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 def test_training_exports_one_file_of_both_flat_outputs(tiny_runs: tuple[Path, Path]) -> None:
     train, _ = tiny_runs
-    header, _ = read_payload(train / "posterior.safetensors")
-    assert header["num_outputs"] == 2
-    posterior = load_run_posterior(train / "posterior.safetensors")
-    assert (posterior.num_outputs, posterior.num_inputs, posterior.state_dim) == (2, 2, 6)
+    for name in ("posterior.safetensors", "posterior_exact.safetensors"):  # ekf, exact targets
+        header, _ = read_payload(train / name)
+        assert header["num_outputs"] == 2
+        posterior = load_run_posterior(train / name)
+        assert (posterior.num_outputs, posterior.num_inputs, posterior.state_dim) == (2, 2, 6)
     summary = json.loads((train / "summary.json").read_text())
+    assert summary["targets"] == "ekf" and set(summary["by_targets"]) == {"exact"}
+    assert set(summary["by_targets"]["exact"]["held_out"]["outputs"]) == {"x", "z"}
+    # the EKF's per-entry RMSE of s = [z, v]: six flat-state entries and two flat inputs
+    assert {f"smoothed_z{i}" for i in range(6)} | {"smoothed_v0", "smoothed_v1"} <= set(
+        summary["estimation_rmse"]
+    )
     assert summary["flat_outputs"] == ["x", "z"]
     for key in ("held_out", "evaluation_reference"):
         outputs = summary[key]["outputs"]
@@ -65,8 +75,11 @@ def test_training_exports_one_file_of_both_flat_outputs(tiny_runs: tuple[Path, P
         assert summary[key]["rmse"] == pytest.approx(pooled, rel=1e-12)
         assert 0.0 <= summary[key]["coverage"] <= 1.0
     data = TrainingData.load(train / "dataset.npz")
-    assert data.u.shape == (60, 2) and data.v.shape == (60, 2)
-    np.testing.assert_array_equal(data.v, data.v_true)  # exact targets
+    assert data.u.shape == (60, 2) and data.v.shape == (60, 2) and data.z.shape == (60, 6)
+    # the dataset holds the EKF/RTS estimates, the truth beside them
+    assert data.provenance["estimated"] and not np.array_equal(data.v, data.v_true)
+    smoothed_v = [summary["estimation_rmse"][f"smoothed_v{i}"] for i in range(2)]
+    assert all(value > 0.0 for value in smoothed_v)
     assert {"training_data.png", "gp_fit_x.png", "gp_fit_z.png"} <= {
         p.name for p in (train / "figures").iterdir()
     }
@@ -103,6 +116,7 @@ def test_results_hold_every_multi_output_field(tiny_runs: tuple[Path, Path]) -> 
     assert len(rows) == TINY_ROWS
     config = load_config(PLANAR, TINY)
     assert {row["controller"] for row in rows} == {e.label for e in config.controllers}
+    assert {row["state_feedback"] for row in rows} == {"ekf", "true"}
     for row in rows:
         assert row["reference"] == "circle"
         assert len(row["output_mean_abs_errors"]) == 2 and len(row["input_mean_abs"]) == 2
@@ -116,7 +130,7 @@ def test_results_hold_every_multi_output_field(tiny_runs: tuple[Path, Path]) -> 
             assert thrust_rate is None and row["input_max_abs"][1] <= pitch[1] + 1e-12
     text = (evaluate / "report.md").read_text()
     assert "## Verdict: SOCP filter vs nominal LQR" in text
-    assert text.count("![path](figures/path_") == 2  # one scenario per bound setting
+    assert text.count("![path](figures/path_") == 4  # one scenario per bound and feedback setting
 
 
 @pytest.mark.slow
