@@ -95,3 +95,10 @@ def _base_row() -> dict:
         "fallbacks": 0,
         "clf_condition_rate": 1.0,
     }
+
+
+def test_an_optimum_a_solver_returns_next_to_a_bound_counts_as_on_it() -> None:
+    rollout = _rollout(2, steps=4)
+    rollout.u = np.array([[0.0, 0.05 - 1e-13], [0.0, -0.05 + 1e-10], [0.0, 0.0499], [0.0, 0.0]])
+    fields = multi_output_fields(rollout, (0, 3), [None, (-0.05, 0.05)], [])
+    assert fields["input_saturation_rates"] == [0.0, 0.5]
