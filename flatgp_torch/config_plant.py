@@ -5,20 +5,32 @@ sensor, the EKF, the LQR outer loop (and CLF) and a reference trajectory. Re-exp
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from flatgp_torch.schema import ALL_POSITIVE, NON_EMPTY, POSITIVE, SchemaError, check, to_data
+from flatgp_torch.schema import (
+    ALL_POSITIVE,
+    NON_EMPTY,
+    POSITIVE,
+    SchemaError,
+    check,
+    describe,
+    to_data,
+)
 
 __all__ = [
     "PLANE_REFERENCES",
     "EkfConfig",
+    "InputBounds",
     "LqrConfig",
     "ReferenceConfig",
     "SensorConfig",
     "StateConstraintConfig",
     "SystemConfig",
+    "input_bound_setting",
+    "is_per_channel",
     "max_omega",
     "reference_arguments",
 ]
@@ -185,3 +197,51 @@ class StateConstraintConfig:
         when it is ``null``)."""
         data = {"a": list(self.a), "b": self.b, "epsilon": self.epsilon}
         return data if self.slack_weight is None else {**data, "slack_weight": self.slack_weight}
+
+
+#: One input-bound setting: ``None`` (unbounded), ``(u_min, u_max)`` of a single input, or one
+#: ``(u_min, u_max)`` pair (or ``None``: that channel unbounded) per input of a multi-input plant.
+InputBounds = tuple[float, float] | tuple[tuple[float, float] | None, ...] | None
+
+
+def _pair(key: str, value: Any) -> tuple[float, float]:
+    """A ``[u_min, u_max]`` pair of finite numbers with ``u_min < u_max``."""
+    if not isinstance(value, (list, tuple)):
+        raise SchemaError(key, f"expected a list, got {describe(value)}")
+    if len(value) != 2:
+        raise SchemaError(key, f"expected a list of 2 values, got {list(value)}")
+    for index, item in enumerate(value):
+        if not (_is_number(item) and math.isfinite(item)):
+            raise SchemaError(f"{key}.{index}", f"expected a finite number, got {describe(item)}")
+    low, high = float(value[0]), float(value[1])
+    if not low < high:
+        raise SchemaError(key, f"needs u_min < u_max, got {[low, high]}")
+    return low, high
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def input_bound_setting(key: str, value: Any) -> InputBounds:
+    """One entry of ``evaluation.input_bounds``, normalised (see :data:`InputBounds`): ``null``,
+    ``[u_min, u_max]``, or a list of per-channel ``[u_min, u_max]`` / ``null`` entries."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)) and value and all(_is_number(v) for v in value):
+        return _pair(key, value)
+    if not isinstance(value, (list, tuple)) or not value:
+        raise SchemaError(
+            key, f"expected null, [u_min, u_max] or a list of per-input pairs, got {value!r}"
+        )
+    channels = tuple(
+        None if item is None else _pair(f"{key}.{index}", item) for index, item in enumerate(value)
+    )
+    if all(channel is None for channel in channels):
+        raise SchemaError(key, "every channel is null: write null for no input bounds")
+    return channels
+
+
+def is_per_channel(bounds: InputBounds) -> bool:
+    """Whether an input-bound setting lists one entry per input (a multi-input plant)."""
+    return bounds is not None and not _is_number(bounds[0])

@@ -21,6 +21,8 @@ from flatgp_torch.config_plant import (
     SensorConfig,
     StateConstraintConfig,
     SystemConfig,
+    input_bound_setting,
+    is_per_channel,
 )
 from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
 from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
@@ -31,7 +33,6 @@ from flatgp_torch.schema import (
     SchemaError,
     at_least,
     check,
-    describe,
 )
 
 __all__ = [
@@ -43,7 +44,6 @@ __all__ = [
     "ExecutionConfig",
     "ExperimentConfig",
     "GpConfig",
-    "InputBounds",
     "KernelConfig",
     "LqrConfig",
     "OutputConfig",
@@ -54,8 +54,6 @@ __all__ = [
     "SystemConfig",
     "TrainingConfig",
     "default_controllers",
-    "input_bound_setting",
-    "is_per_channel",
 ]
 
 
@@ -316,54 +314,6 @@ class ScenarioConfig:
             ReferenceConfig(self.kind, self.amplitude, omega, self.amplitudes, self.omega_ratios)
             for omega in self.omegas
         )
-
-
-#: One input-bound setting: ``None`` (unbounded), ``(u_min, u_max)`` of a single input, or one
-#: ``(u_min, u_max)`` pair (or ``None``: that channel unbounded) per input of a multi-input plant.
-InputBounds = tuple[float, float] | tuple[tuple[float, float] | None, ...] | None
-
-
-def _pair(key: str, value: Any) -> tuple[float, float]:
-    """A ``[u_min, u_max]`` pair of finite numbers with ``u_min < u_max``."""
-    if not isinstance(value, (list, tuple)):
-        raise ConfigError(key, f"expected a list, got {describe(value)}")
-    if len(value) != 2:
-        raise ConfigError(key, f"expected a list of 2 values, got {list(value)}")
-    for index, item in enumerate(value):
-        if not (_is_number(item) and math.isfinite(item)):
-            raise ConfigError(f"{key}.{index}", f"expected a finite number, got {describe(item)}")
-    low, high = float(value[0]), float(value[1])
-    if not low < high:
-        raise ConfigError(key, f"needs u_min < u_max, got {[low, high]}")
-    return low, high
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def input_bound_setting(key: str, value: Any) -> InputBounds:
-    """One entry of ``evaluation.input_bounds``, normalised (see :data:`InputBounds`): ``null``,
-    ``[u_min, u_max]``, or a list of per-channel ``[u_min, u_max]`` / ``null`` entries."""
-    if value is None:
-        return None
-    if isinstance(value, (list, tuple)) and value and all(_is_number(v) for v in value):
-        return _pair(key, value)
-    if not isinstance(value, (list, tuple)) or not value:
-        raise ConfigError(
-            key, f"expected null, [u_min, u_max] or a list of per-input pairs, got {value!r}"
-        )
-    channels = tuple(
-        None if item is None else _pair(f"{key}.{index}", item) for index, item in enumerate(value)
-    )
-    if all(channel is None for channel in channels):
-        raise ConfigError(key, "every channel is null: write null for no input bounds")
-    return channels
-
-
-def is_per_channel(bounds: InputBounds) -> bool:
-    """Whether an input-bound setting lists one entry per input (a multi-input plant)."""
-    return bounds is not None and not _is_number(bounds[0])
 
 
 @dataclass(frozen=True)

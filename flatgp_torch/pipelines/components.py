@@ -22,8 +22,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from flatgp_torch.config import ConfigError, ControllerConfig, ExperimentConfig, ReferenceConfig
-from flatgp_torch.config_plant import reference_arguments
-from flatgp_torch.config_schema import InputBounds, is_per_channel
+from flatgp_torch.config_plant import InputBounds, is_per_channel, reference_arguments
 from flatgp_torch.control.chance_constraints import ChanceConstraint
 from flatgp_torch.control.clf import ClfDesign, lqr_clf
 from flatgp_torch.control.controllers import CONTROLLERS, Controller, Posterior, make_controller

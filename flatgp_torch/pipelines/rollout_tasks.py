@@ -31,7 +31,7 @@ import numpy as np
 
 from flatgp_torch import report
 from flatgp_torch.config import ExperimentConfig, from_dict, to_dict
-from flatgp_torch.config_schema import InputBounds
+from flatgp_torch.config_plant import InputBounds
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.control.controllers import Controller
 from flatgp_torch.gp.inverse_posterior import InversePosterior

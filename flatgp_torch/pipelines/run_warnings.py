@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from flatgp_torch.config import ExperimentConfig
-from flatgp_torch.config_schema import InputBounds, is_per_channel
+from flatgp_torch.config_plant import InputBounds, is_per_channel
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.pipelines.components import Components, reference_from_config
 from flatgp_torch.references import Reference
