@@ -12,7 +12,7 @@ lqr:
   Q: [20.0, 15.0, 5.0, 20.0, 15.0, 5.0]    # diagonal state weight, the 1-D paper's weights on each axis (length n = 6)
   R: 0.1                                   # input weight of each flat input (x''', z''')
 training:
-  reference: {kind: per_axis_t_sin, amplitudes: [0.6, 0.4], omega: 1.0, omega_ratios: [1.0, 1.3]}  # y_i = A_i t sin(w r_i t): both axes excited at unrelated frequencies, thrust > 0, |pitch| < 25 deg
+  reference: {kind: per_axis_t_sin, amplitudes: [0.6, 0.4], omega: 1.0, omega_ratios: [1.0, 1.3]}  # y_i = A_i t sin(w r_i t): both axes excited at unrelated frequencies, thrust > 0, |pitch| < 28 deg
   duration: 6.25                           # [s]; the last held_out_fraction (1.25 s) is held out
   control_dt: 0.01                         # control and sensor period [s]
   sim_dt: 0.002                            # RK4 step of the plant [s]
