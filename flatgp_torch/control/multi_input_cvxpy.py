@@ -8,8 +8,10 @@ The problem of :mod:`~flatgp_torch.control.multi_input_problem`,
     \kappa_r \cdot x + \lVert L_r x \rVert_2 \le d_r, \quad u_k \ge u_{min,k}\ (\text{finite}),
     \quad u_k \le u_{max,k}\ (\text{finite}),
 
-:math:`x = [1, u]`, is built once per structure (``p``, ``m``, number of rows, which bounds are
-finite) with every datum a :class:`cvxpy.Parameter` (:math:`M`, :math:`\kappa_r`,
+:math:`x = [1, u]`, :math:`M^\top M = G`, :math:`L_r^\top L_r = S_r` (the factors of
+:class:`~flatgp_torch.control.multi_input_problem.FilterData`), is built once per structure
+(``p``, ``m``, number of rows, which bounds are finite) with every datum a
+:class:`cvxpy.Parameter` (:math:`M`, :math:`\kappa_r`,
 :math:`L_r`, :math:`\rho_r` ``nonneg``, the finite bounds); it is DPP (asserted), so cvxpy
 compiles it once and each solve only substitutes parameter values.
 """
@@ -28,7 +30,7 @@ from flatgp_torch.control.filter_base import (
     STATUS_INACCURATE,
     STATUS_OPTIMAL,
 )
-from flatgp_torch.control.multi_input_problem import FilterData, FilterStructure, solver_rows
+from flatgp_torch.control.multi_input_problem import FilterData, FilterStructure
 
 __all__ = ["CvxpyFilterProblem"]
 
@@ -45,14 +47,14 @@ class CvxpyFilterProblem:
     def __init__(self, structure: FilterStructure) -> None:
         import cvxpy as cp
 
-        p, m, rows, lower_finite, upper_finite = structure
+        _, m, rows, lower_finite, upper_finite = structure
         width = m + 1
         self._cp = cp
         self._lower_index = np.flatnonzero(lower_finite)
         self._upper_index = np.flatnonzero(upper_finite)
         self._u = cp.Variable(m, name="u")
         self._slack = cp.Variable(rows, name="slack")
-        self._cost = cp.Parameter((p * (m + 2), width), name="cost_factor")
+        self._cost = cp.Parameter((width, width), name="cost_factor")
         self._weights = cp.Parameter(rows, nonneg=True, name="weights")
         self._linear = cp.Parameter((rows, width), name="linear")
         self._factors = [cp.Parameter((width, width), name=f"factor_{r}") for r in range(rows)]
@@ -85,8 +87,8 @@ class CvxpyFilterProblem:
 
         Returns ``(u, "optimal" | "optimal_inaccurate")`` or ``(None, fallback status)``.
         """
-        linear, factor, weights = solver_rows(data)
-        self._cost.value = data.cost_factor
+        linear, factor, weights = data.scaled_rows()
+        self._cost.value = data.cost_factor()
         self._weights.value = weights
         self._linear.value = linear
         for parameter, value in zip(self._factors, factor, strict=True):

@@ -50,7 +50,9 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dposv
 
+from flatgp_torch._psd import project_psd
 from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
 from flatgp_torch.control.filter_base import (
     FALLBACK_NO_INPUT_EFFECT,
@@ -63,10 +65,9 @@ from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem
 from flatgp_torch.control.multi_input_direct import DirectFilterProblem
 from flatgp_torch.control.multi_input_problem import (
     FilterData,
+    FilterReduction,
     FilterStructure,
     fallback_input,
-    filter_data,
-    row_excess,
 )
 from flatgp_torch.control.settings import FilterSettings
 
@@ -158,7 +159,10 @@ class MultiInputFilter:
         self.beta_half, self.rho = settings.beta_half, settings.rho
         self.chance = chance if chance is not None and len(chance) else None
         self.method = method
-        rows = 1 + (len(self.chance) if self.chance is not None else 0)
+        self._reduction = FilterReduction(
+            self.p, self.m, beta_half=self.beta_half, rho=self.rho, chance=self.chance
+        )
+        rows = self._reduction.rows
         structure: FilterStructure = (
             self.p, self.m, rows,
             tuple(np.isfinite(self.u_min).tolist()), tuple(np.isfinite(self.u_max).tolist()),
@@ -209,7 +213,10 @@ class MultiInputFilter:
         z: ArrayLike | None = None,
     ) -> MultiInputSolution:
         """Solve one step: ``c`` (p, m+1), ``Sigma`` (p, m+1, m+1), ``v_des``/``v_nom``/``w`` (p,),
-        ``h``, ``z`` the stacked flat state (required with chance constraints). Never raises on data."""
+        ``h``, ``z`` the stacked flat state (required with chance constraints). Never raises on data.
+
+        The shapes are checked and ``Sigma`` is symmetrised and projected onto the PSD cone
+        (:func:`~flatgp_torch._psd.project_psd`), then the step is :meth:`solve_form`'s."""
         start = time.perf_counter()
         c, sigma, v_des, v_nom, w, *state = self._arrays(c, Sigma, (v_des, v_nom, w), z)
         h = float(h)
@@ -217,16 +224,46 @@ class MultiInputFilter:
             math.isfinite(h)
             and all(np.isfinite(x).all() for x in (c, sigma, v_des, v_nom, w, *state))
         ):
-            u = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
-            chance_slacks = np.full(len(self.chance) if self.chance is not None else 0, math.nan)
-            elapsed = time.perf_counter() - start
-            return MultiInputSolution(
-                u, math.nan, FALLBACK_NONFINITE_INPUT, elapsed, chance_slacks=chance_slacks
-            )
-        data = filter_data(
-            c, sigma, v_des=v_des, v_nom=v_nom, w=w, h=h, beta_half=self.beta_half,
-            rho=self.rho, chance=self.chance, z=state[0] if state else None,
-        )  # fmt: skip
+            return self._nonfinite(start)
+        sigma = project_psd(0.5 * (sigma + np.swapaxes(sigma, -1, -2)))
+        return self._decide(start, c, sigma, v_des, v_nom, w, h, state[0] if state else None)
+
+    def solve_form(
+        self,
+        c: FloatArray,
+        Sigma: FloatArray,
+        *,
+        v_des: FloatArray,
+        v_nom: FloatArray,
+        w: FloatArray,
+        h: float,
+        z: FloatArray | None = None,
+    ) -> MultiInputSolution:
+        r""":meth:`solve` for trusted per-step values: no shape checks, no projection.
+
+        ``c`` ``(p, m+1)`` and ``Sigma`` ``(p, m+1, m+1)`` float64 arrays, ``Sigma`` symmetric PSD
+        (what :meth:`~flatgp_torch.gp.multi_output_posterior.MultiOutputPosterior.affine_form`
+        returns); ``v_des``, ``v_nom``, ``w`` float64 arrays of shape ``(p,)``; ``h`` a float;
+        ``z`` ``(n_z,)`` with chance constraints. Non-finite data still fall back
+        (``fallback:nonfinite_input``, detected on the reduced data); never raises on data.
+        """
+        return self._decide(time.perf_counter(), c, Sigma, v_des, v_nom, w, h, z)
+
+    def _decide(
+        self,
+        start: float,
+        c: FloatArray,
+        sigma: FloatArray,
+        v_des: FloatArray,
+        v_nom: FloatArray,
+        w: FloatArray,
+        h: float,
+        z: FloatArray | None,
+    ) -> MultiInputSolution:
+        """The one implementation behind :meth:`solve` and :meth:`solve_form`."""
+        data = self._reduction.reduce(c, sigma, v_des, v_nom, w, h, z)
+        if not data.is_finite():
+            return self._nonfinite(start)
         if not np.trace(data.hessian) > 0.0:
             return self._fallback(data, FALLBACK_NO_INPUT_EFFECT, start)
         if self.method == "direct":
@@ -242,6 +279,15 @@ class MultiInputFilter:
             return self._result(data, u, label + (RETRIED_SUFFIX if attempt else ""), start)
         return self._fallback(data, failure, start)
 
+    def _nonfinite(self, start: float) -> MultiInputSolution:
+        """Non-finite data: the input 0 clipped to the bounds, every slack NaN."""
+        u = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
+        chance_slacks = np.full(self._reduction.rows - 1, math.nan)
+        elapsed = time.perf_counter() - start
+        return MultiInputSolution(
+            u, math.nan, FALLBACK_NONFINITE_INPUT, elapsed, chance_slacks=chance_slacks
+        )
+
     def _fallback(self, data: FilterData, status: str, start: float) -> MultiInputSolution:
         return self._result(data, fallback_input(data, self.u_min, self.u_max), status, start)
 
@@ -250,22 +296,23 @@ class MultiInputFilter:
     ) -> MultiInputSolution:
         """Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs."""
         u = np.minimum(np.maximum(u, self.u_min), self.u_max)
-        slacks = np.maximum(row_excess(data, u), 0.0)
+        slacks = np.maximum(data.excess(u), 0.0)
         return MultiInputSolution(
             u, float(slacks[0]), status, time.perf_counter() - start, chance_slacks=slacks[1:]
         )
 
 
 def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray | None:
-    r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`)."""
-    try:
-        u = np.linalg.solve(data.hessian, -0.5 * data.gradient)
-    except (
-        np.linalg.LinAlgError
-    ):  # exactly singular: the minimiser is not unique, let the solver pick
+    r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`).
+
+    :math:`Q u = -G_{u0}` by Cholesky (LAPACK ``dposv``); ``None`` if :math:`Q` is not positive
+    definite (a singular :math:`Q`: the minimiser is not unique, the solver picks one).
+    """
+    _, u, info = dposv(data.hessian, -data.gram[1:, 0])
+    if info != 0:
         return None
     inside = bool(np.all((u >= u_min) & (u <= u_max)) and np.isfinite(u).all())
-    return u if inside and bool(np.all(row_excess(data, u) <= 0.0)) else None
+    return u if inside and bool(np.all(data.excess(u) <= 0.0)) else None
 
 
 def solve_multi_input_filter(

@@ -6,44 +6,54 @@ filter with ``J`` flat-state chance constraints (:mod:`~flatgp_torch.control.cha
 
 .. math::
 
-    \min_{u, d, s}\; \lVert M x \rVert^2 + \rho d^2 + \textstyle\sum_j \rho_j s_j^2
-    \quad\text{s.t.}\quad \kappa_r \cdot x + \lVert L_r x \rVert_2 \le d_r \;(r = 0..J),
+    \min_{u, d, s}\; x^\top G x + \rho d^2 + \textstyle\sum_j \rho_j s_j^2
+    \quad\text{s.t.}\quad \kappa_r \cdot x + \sqrt{x^\top S_r x} \le d_r \;(r = 0..J),
     \quad u_{min} \le u \le u_{max},
 
-with :math:`d_0 = d`, :math:`d_j = s_j`. Every row :math:`r` has the form
-:math:`g_r \cdot \mu(u) + o_r + q_r \sqrt{\sum_i g_{ri}^2 \sigma_i^2(u)}`:
+with :math:`d_0 = d`, :math:`d_j = s_j` and the Gram matrix of the tracking objective
+
+.. math::
+
+    G = \textstyle\sum_i (c_i - v_{des,i} e_0)(c_i - v_{des,i} e_0)^\top + \sum_i \Sigma_i,
+
+so that :math:`x^\top G x = \sum_i (\mu_i - v_{des,i})^2 + \sum_i \sigma_i^2` (DESIGN §5).
+Every row :math:`r` has the form :math:`g_r \cdot \mu(u) + o_r + q_r \sqrt{\sum_i g_{ri}^2
+\sigma_i^2(u)}`:
 
 * the CLF row: :math:`g_0 = 2 w`, :math:`o_0 = -2 w \cdot v_{nom} - h`, :math:`q_0 = \beta^{1/2}`
   (so that :math:`q_0 \sqrt{\cdot} = 2 \beta^{1/2} \sqrt{\sum_i w_i^2 \sigma_i^2}`);
 * chance row :math:`j`: :math:`g_j = B_d^\top a_j`, :math:`o_j = a_j^\top A_d z - b_j`,
   :math:`q_j = \Phi^{-1}(1 - \epsilon_j)`.
 
-Hence :math:`\kappa_r = C^\top g_r + o_r e_0` and :math:`L_r` stacks :math:`q_r |g_{ri}| R_i` with
-:math:`R_i^\top R_i = \Sigma_i` (the eigen-factor of the PSD-projected, symmetrised
-:math:`\Sigma_i`, never a division by a variance); :math:`M` stacks the rows
-:math:`c_i - v_{des,i} e_0` and the :math:`R_i`, so :math:`\lVert M x \rVert^2` is the objective
-of DESIGN §5. Eliminating the slacks (:math:`d_r = \max(e_r(u), 0)` at the optimum, so
-:math:`d, s_j \ge 0` hold without being imposed) gives the convex function that
-:func:`objective` evaluates and an independent solver can minimise over the box.
+Hence :math:`\kappa_r = C^\top g_r + o_r e_0` and :math:`S_r = \sum_i q_r^2 g_{ri}^2 \Sigma_i`.
+A conic solver needs a factor :math:`L_r^\top L_r = S_r` (:meth:`FilterData.cone_factors`,
+the Cholesky factor, the eigen-factor of a singular :math:`S_r`); the shortcut of the fast
+path and the slacks need none. Eliminating the slacks (:math:`d_r = \max(e_r(u), 0)` at the
+optimum, so :math:`d, s_j \ge 0` hold without being imposed) gives the convex function that
+:meth:`FilterData.objective` evaluates and an independent solver can minimise over the box.
+
+:class:`FilterReduction` holds what depends only on the filter (``p``, ``m``, ``beta_half``,
+``rho``, the chance constraints) and reduces each step's data into one reused
+:class:`FilterData`: a dozen small numpy operations, no allocation of the data.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpotrf
 
 from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
 
 __all__ = [
     "FilterData",
+    "FilterReduction",
     "FilterStructure",
     "fallback_input",
     "filter_data",
-    "objective",
-    "row_excess",
-    "solver_rows",
+    "psd_factor",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -51,41 +61,173 @@ FilterStructure = tuple[int, int, int, tuple[bool, ...], tuple[bool, ...]]
 """``(p, m, rows, lower_finite, upper_finite)``: what fixes the shape of a solver's problem."""
 
 
-@dataclass(frozen=True)
+def psd_factor(matrix: FloatArray) -> FloatArray:
+    r"""An upper-triangular (or eigen-) factor :math:`L` with :math:`L^\top L = S` of a PSD ``matrix``.
+
+    The Cholesky factor (LAPACK ``dpotrf``, reading the upper triangle) when it exists, else the
+    eigen-factor :math:`\mathrm{diag}(\sqrt{\max(\lambda, 0)}) V^\top` of the symmetrised matrix
+    (a singular :math:`S`: negative eigenvalues are round-off and dropped).
+    """
+    factor, info = dpotrf(matrix, lower=0, clean=1)
+    if info == 0:
+        return factor
+    eigenvalues, eigenvectors = np.linalg.eigh(0.5 * (matrix + matrix.T))
+    return np.sqrt(np.maximum(eigenvalues, 0.0))[:, None] * eigenvectors.T
+
+
 class FilterData:
-    r"""One instance of the filter, reduced (see the module docstring).
+    r"""One instance of the filter, reduced (see the module docstring); filled by :class:`FilterReduction`.
 
-    Attributes:
-        cost_factor: ``(p (m + 2), m + 1)`` :math:`M`, objective :math:`\lVert M x \rVert^2`.
-        hessian: ``(m, m)`` :math:`Q = (M^\top M)_{uu}`; gradient: ``(m,)`` :math:`2 (M^\top M)_{u0}`.
-        linear: ``(J + 1, m + 1)`` :math:`\kappa_r`; factor: ``(J + 1, m + 1, m + 1)`` :math:`L_r`,
-            the triangular QR factor of the stacked :math:`q_r |g_{ri}| R_i` (same norm of
-            :math:`L_r x`, a cone of size :math:`m + 2` instead of :math:`p (m + 1) + 1`).
+    Attributes (views of one buffer, rewritten in place at every step):
+        gram: ``(m + 1, m + 1)`` :math:`G`, objective :math:`x^\top G x`.
+        linear: ``(J + 1, m + 1)`` :math:`\kappa_r`.
+        cone_gram: ``(J + 1, m + 1, m + 1)`` :math:`S_r`, :math:`\lVert L_r x \rVert^2 = x^\top S_r x`.
         weights: ``(J + 1,)`` slack weights :math:`\rho, \rho_1, \dots, \rho_J`.
-        coupled: ``(J + 1,)`` whether row :math:`r` depends on :math:`u` at all.
     """
 
-    cost_factor: FloatArray
-    hessian: FloatArray
-    gradient: FloatArray
-    linear: FloatArray
-    factor: FloatArray
-    weights: FloatArray
-    coupled: NDArray[np.bool_]
+    __slots__ = ("_buffer", "cone_gram", "gram", "linear", "weights")
+
+    def __init__(self, num_inputs: int, rows: int, weights: FloatArray) -> None:
+        width = num_inputs + 1
+        sizes = np.cumsum([width * width, rows * width, rows * width * width])
+        self._buffer = np.zeros(sizes[-1])
+        self.gram = self._buffer[: sizes[0]].reshape(width, width)
+        self.linear = self._buffer[sizes[0] : sizes[1]].reshape(rows, width)
+        self.cone_gram = self._buffer[sizes[1] :].reshape(rows, width, width)
+        self.weights = np.array(weights, dtype=np.float64)
+
+    @property
+    def hessian(self) -> FloatArray:
+        r"""``(m, m)`` :math:`Q = G_{uu}`: the objective is :math:`u^\top Q u + \text{gradient} \cdot u + G_{00}`."""
+        return self.gram[1:, 1:]
+
+    @property
+    def gradient(self) -> FloatArray:
+        r"""``(m,)`` :math:`2 G_{u0}`."""
+        return 2.0 * self.gram[1:, 0]
+
+    def is_finite(self) -> bool:
+        """Whether every reduced number is finite (NaN or infinity in any datum makes one of them not)."""
+        return bool(np.isfinite(self._buffer).all())
+
+    def excess(self, u: FloatArray) -> FloatArray:
+        r""":math:`e_r(u) = \kappa_r \cdot x + \sqrt{x^\top S_r x}` of every row, shape ``(J + 1,)``."""
+        x = np.concatenate(([1.0], u))
+        return self.linear @ x + np.sqrt(np.maximum((self.cone_gram @ x) @ x, 0.0))
+
+    def objective(self, u: FloatArray) -> float:
+        r"""The filter objective at the optimal slacks: :math:`x^\top G x + \sum_r \rho_r \max(e_r, 0)^2`."""
+        x = np.concatenate(([1.0], u))
+        slack = np.maximum(self.excess(u), 0.0)
+        return float(x @ self.gram @ x + self.weights @ (slack * slack))
+
+    def cost_factor(self) -> FloatArray:
+        r"""``(m + 1, m + 1)`` :math:`M` with :math:`M^\top M = G` (:func:`psd_factor`)."""
+        return psd_factor(self.gram)
+
+    def scaled_rows(
+        self, linear: FloatArray | None = None, factors: FloatArray | None = None
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        r"""``(linear, factors, weights)`` of the rows as the conic solvers see them.
+
+        Each row is divided by the size of its dependence on :math:`u`,
+        :math:`s_r = \lVert [\kappa_{r,u}, L_{r,u}] \rVert_F = (\lVert \kappa_{r,u} \rVert^2 +
+        \operatorname{tr} S_{r,uu})^{1/2}` (no factor needed), and its slack weight multiplied by
+        :math:`s_r^2`: the same problem in the slack :math:`d_r / s_r`, but with cones of unit
+        scale (unscaled, a CLF row with a tiny :math:`w` was seen to stop Clarabel at its
+        iteration limit). The factor :math:`L_r / s_r` is :func:`psd_factor` of :math:`S_r / s_r^2`.
+        A row that does not involve :math:`u` (:math:`s_r = 0`, or so small that its square
+        underflows) has its slack fixed by the data, :math:`\max(e_r, 0)`, whatever the input; it is
+        replaced by :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (met with :math:`d_r = 0`, a
+        non-degenerate cone), because an all-zero cone was seen to stall Clarabel too (DESIGN §3).
+        The slacks returned to the caller are always those of :meth:`excess`.
+
+        ``linear`` ``(J + 1, m + 1)`` and ``factors`` ``(J + 1, m + 1, m + 1)``: arrays to write
+        into (new ones if ``None``).
+        """
+        rows, width = self.linear.shape
+        linear = np.empty((rows, width)) if linear is None else linear
+        factors = np.empty((rows, width, width)) if factors is None else factors
+        dependence = np.einsum("rii->r", self.cone_gram[:, 1:, 1:])
+        dependence += np.einsum("ri,ri->r", self.linear[:, 1:], self.linear[:, 1:])
+        scale2 = dependence.tolist()
+        for r, size2 in enumerate(scale2):
+            if size2 > 0.0:
+                np.divide(self.linear[r], math.sqrt(size2), out=linear[r])
+                factors[r] = psd_factor(self.cone_gram[r] / size2)
+            else:
+                scale2[r] = 1.0
+                linear[r] = 0.0
+                linear[r, 0] = -1.0
+                factors[r] = 0.0
+                factors[r, 0, 0] = 1.0
+        return linear, factors, self.weights * scale2
 
 
-def _psd_factor(sigma: FloatArray) -> FloatArray:
-    r""":math:`R_i` with :math:`R_i^\top R_i` the PSD projection of the symmetrised :math:`\Sigma_i`.
+class FilterReduction:
+    r"""What one filter's data reduction needs beyond the step's data, and the :class:`FilterData` it fills.
 
-    The Cholesky factor when every :math:`\Sigma_i` is positive definite (the usual case, and
-    cheaper), otherwise the eigen-factor :math:`\mathrm{diag}(\sqrt{\max(\lambda, 0)}) V^\top`.
+    Args:
+        num_outputs: ``p``; num_inputs: ``m``; beta_half, rho: the filter's (validated) settings.
+        chance: the flat-state chance constraints, or ``None``.
     """
-    symmetric = 0.5 * (sigma + np.swapaxes(sigma, -1, -2))
-    try:
-        return np.swapaxes(np.linalg.cholesky(symmetric), -1, -2)
-    except np.linalg.LinAlgError:
-        eigenvalues, eigenvectors = np.linalg.eigh(symmetric)
-    return np.sqrt(np.maximum(eigenvalues, 0.0))[..., :, None] * np.swapaxes(eigenvectors, -1, -2)
+
+    def __init__(
+        self,
+        num_outputs: int,
+        num_inputs: int,
+        *,
+        beta_half: float,
+        rho: float,
+        chance: FlatStateChanceConstraints | None = None,
+    ) -> None:
+        p, width = num_outputs, num_inputs + 1
+        chance = chance if chance is not None and len(chance) else None
+        rows = 1 + (len(chance) if chance is not None else 0)
+        self.p, self.m, self.rows = p, num_inputs, rows
+        self.chance = chance
+        self._clf_scale2 = 4.0 * beta_half * beta_half
+        self._g = np.zeros((rows, p))
+        self._s2 = np.zeros((rows, p))
+        self._offsets = np.zeros(rows)
+        self._shifted = np.zeros((p, width))
+        self._sigma_sum = np.zeros((width, width))
+        weights = [rho]
+        if chance is not None:
+            self._g[1:] = chance.input_weights
+            self._s2[1:] = (chance.quantiles[:, None] * chance.input_weights) ** 2
+            weights += chance.slack_weights.tolist()
+        self.data = FilterData(num_inputs, rows, np.array(weights))
+        self._cone_flat = self.data.cone_gram.reshape(rows, width * width)
+
+    def reduce(
+        self,
+        c: FloatArray,
+        sigma: FloatArray,
+        v_des: FloatArray,
+        v_nom: FloatArray,
+        w: FloatArray,
+        h: float,
+        z: FloatArray | None = None,
+    ) -> FilterData:
+        r"""Fill and return :attr:`data` from ``c (p, m+1)``, symmetric PSD ``sigma (p, m+1, m+1)``,
+        ``v_des``, ``v_nom``, ``w (p,)``, ``h`` and (with chance constraints) ``z``; no checks."""
+        data, g, offsets, shifted = self.data, self._g, self._offsets, self._shifted
+        np.multiply(w, 2.0, out=g[0])
+        np.multiply(w, w, out=self._s2[0])
+        self._s2[0] *= self._clf_scale2
+        offsets[0] = -float(g[0] @ v_nom) - h
+        if self.chance is not None:
+            np.subtract(self.chance.state_weights @ z, self.chance.offsets, out=offsets[1:])
+        np.copyto(shifted, c)
+        shifted[:, 0] -= v_des
+        np.matmul(shifted.T, shifted, out=data.gram)
+        np.sum(sigma, axis=0, out=self._sigma_sum)
+        data.gram += self._sigma_sum
+        np.matmul(g, c, out=data.linear)
+        data.linear[:, 0] += offsets
+        np.matmul(self._s2, sigma.reshape(self.p, -1), out=self._cone_flat)
+        return data
 
 
 def filter_data(
@@ -101,84 +243,16 @@ def filter_data(
     chance: FlatStateChanceConstraints | None = None,
     z: FloatArray | None = None,
 ) -> FilterData:
-    """Reduce validated, finite arrays (``c`` (p, m+1), ``sigma`` (p, m+1, m+1), ...) to :class:`FilterData`."""
+    """Reduce finite arrays (``c`` (p, m+1), symmetric PSD ``sigma`` (p, m+1, m+1), ...) to a new :class:`FilterData`."""
     p, width = c.shape
-    root = _psd_factor(sigma)
-    shifted = c.copy()
-    shifted[:, 0] -= v_des
-    cost_factor = np.concatenate([shifted, root.reshape(p * width, width)])
-    gram = cost_factor.T @ cost_factor
-    g = 2.0 * w[None]
-    linear = g @ c
-    linear[0, 0] -= 2.0 * (w @ v_nom) + h
-    scale = beta_half * np.abs(g)
-    weights = np.array([rho])
-    if chance is not None and len(chance):
-        g = np.concatenate([g, chance.input_weights])
-        chance_linear = chance.input_weights @ c
-        chance_linear[:, 0] += chance.state_terms(z)
-        linear = np.concatenate([linear, chance_linear])
-        scale = np.concatenate([scale, chance.quantiles[:, None] * np.abs(chance.input_weights)])
-        weights = np.concatenate([weights, chance.slack_weights])
-    stacked = (scale[:, :, None, None] * root[None]).reshape(len(g), p * width, width)
-    factor = np.linalg.qr(stacked, mode="r")
-    rows = len(g)
-    coupled = np.concatenate([linear[:, 1:], factor[:, :, 1:].reshape(rows, -1)], axis=1).any(
-        axis=1
-    )
-    return FilterData(
-        cost_factor, gram[1:, 1:], 2.0 * gram[1:, 0], linear, factor, weights, coupled
-    )
-
-
-def solver_rows(data: FilterData) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r"""``(linear, factor, weights)`` of the rows as the conic solvers see them.
-
-    Each row is divided by the size of its dependence on :math:`u`,
-    :math:`s_r = \lVert [\kappa_{r,u}, L_{r,u}] \rVert_F`, and its slack weight multiplied by
-    :math:`s_r^2`: the same problem in the slack :math:`d_r / s_r`, but with cones of unit scale
-    (unscaled, a CLF row with a tiny :math:`w` was seen to stop Clarabel at its iteration
-    limit). A row that does not involve :math:`u` (:math:`s_r = 0`) has its slack fixed by the
-    data, :math:`\max(e_r, 0)`, whatever the input; it is replaced by
-    :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (met with :math:`d_r = 0`, a non-degenerate
-    cone), because an all-zero cone was seen to stall Clarabel
-    too (DESIGN §3). The slacks returned to the caller are always those of :func:`row_excess`.
-    """
-    rows = len(data.weights)
-    dependence = np.concatenate(
-        [data.linear[:, 1:], data.factor[:, :, 1:].reshape(rows, -1)], axis=1
-    )
-    scale = np.linalg.norm(dependence, axis=1)
-    decoupled = ~data.coupled
-    scale[decoupled] = 1.0
-    linear = data.linear / scale[:, None]
-    factor = data.factor / scale[:, None, None]
-    if decoupled.any():
-        linear[decoupled] = 0.0
-        linear[decoupled, 0] = -1.0
-        factor[decoupled] = 0.0
-        factor[decoupled, 0, 0] = 1.0
-    return linear, factor, data.weights * scale * scale
-
-
-def row_excess(data: FilterData, u: FloatArray) -> FloatArray:
-    r""":math:`e_r(u) = \kappa_r \cdot x + \lVert L_r x \rVert` of every row, shape ``(J + 1,)``."""
-    x = np.concatenate([[1.0], u])
-    return data.linear @ x + np.linalg.norm(data.factor @ x, axis=1)
-
-
-def objective(data: FilterData, u: FloatArray) -> float:
-    r"""The filter objective at the optimal slacks: :math:`\lVert M x \rVert^2 + \sum_r \rho_r \max(e_r, 0)^2`."""
-    x = np.concatenate([[1.0], u])
-    residual = data.cost_factor @ x
-    slack = np.maximum(row_excess(data, u), 0.0)
-    return float(residual @ residual + data.weights @ (slack * slack))
+    reduction = FilterReduction(p, width - 1, beta_half=beta_half, rho=rho, chance=chance)
+    return reduction.reduce(c, sigma, v_des, v_nom, w, h, z)
 
 
 def fallback_input(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray:
     r"""The unconstrained minimiser of the tracking objective, clipped to the bounds.
 
-    :math:`\arg\min_u \lVert M x \rVert^2` solves :math:`2 Q u = -\text{gradient}`; with a singular
+    :math:`\arg\min_u x^\top G x` solves :math:`2 Q u = -\text{gradient}`; with a singular
     :math:`Q` the least-squares (minimum-norm) solution is taken. For ``m = 1`` this is the
     clipped closed form of paper eq. (14).
     """
