@@ -26,7 +26,11 @@ from flatgp_torch.control.filter_base import (
     clipped_closed_form,
     slack,
 )
-from flatgp_torch.control.filter_coefficients import FilterCoefficients
+from flatgp_torch.control.filter_coefficients import (
+    INPUT_EFFECT_MIN,
+    FilterCoefficients,
+    flat_choice,
+)
 from flatgp_torch.control.settings import FilterSettings
 
 __all__ = ["BoundedQuadratic", "SocpFilter"]
@@ -101,7 +105,7 @@ class SocpFilter(OneStepFilter):
             raise RuntimeError("the filter SOCP must be DPP, so that cvxpy compiles it only once")
 
     def _solve_finite(self, coef: FilterCoefficients, start: float) -> FilterSolution:
-        if not coef.qa > 0.0:
+        if not coef.qa >= INPUT_EFFECT_MIN:
             return self._fallback(coef, FALLBACK_NO_INPUT_EFFECT, start)
         if coef.k == 0.0 and coef.s == 0.0:  # w = 0: the CLF condition does not involve u
             u = clipped_closed_form(coef, self.u_min, self.u_max, SCALAR_MATH)
@@ -120,6 +124,7 @@ class SocpFilter(OneStepFilter):
             # Clarabel meets the bounds to its feasibility tolerance: clip, and the slack is the
             # one the returned input needs.
             u = min(max(float(self._u.value), self.u_min), self.u_max)
+            u = flat_choice(coef, u, self.u_min, self.u_max, SCALAR_MATH)
             d = slack(coef, u)
             label = STATUS_OPTIMAL if self.problem.status == self._cp.OPTIMAL else STATUS_INACCURATE
             if attempt:

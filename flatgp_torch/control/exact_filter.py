@@ -68,11 +68,14 @@ from flatgp_torch.control.filter_base import (
     STATUS_OPTIMAL,
     FilterSolution,
     OneStepFilter,
+    slack,
 )
 from flatgp_torch.control.filter_coefficients import (
+    INPUT_EFFECT_MIN,
     FilterCoefficients,
     clf_excess,
     filter_objective,
+    flat_choice,
     residuals,
 )
 
@@ -147,9 +150,11 @@ def minimise(coef: FilterCoefficients, u_min: Any, u_max: Any, xp: Any) -> tuple
     Returns ``(u, d, code)`` with the optimal slack :math:`d = \max(g(u), 0)` and ``code`` one of
     :data:`CODE_OPTIMAL`, :data:`CODE_DEGENERATE` (no finite minimiser of :math:`q`: the GP
     predicts no effect of the input; ``u`` is then NaN) or :data:`CODE_NOT_CONVERGED` (iteration
-    limit reached; not observed in testing). The coefficients must be finite.
+    limit reached; not observed in testing). The coefficients must be finite. A curvature
+    :math:`q_a` below :data:`~flatgp_torch.control.filter_coefficients.INPUT_EFFECT_MIN` is
+    degenerate.
     """
-    positive = coef.qa > 0.0
+    positive = coef.qa >= INPUT_EFFECT_MIN
     u_free = -coef.qb / (2.0 * xp.where(positive, coef.qa, 1.0))
     well_posed = positive & xp.isfinite(u_free)
     degenerate = xp.logical_not(well_posed)
@@ -233,4 +238,7 @@ class ExactFilter(OneStepFilter):
         u, d, code = minimise(coef, self.u_min, self.u_max, SCALAR_MATH)
         if code != CODE_OPTIMAL:
             return self._fallback(coef, EXACT_STATUS[code], start)
+        chosen = flat_choice(coef, u, self.u_min, self.u_max, SCALAR_MATH)
+        if chosen != u:
+            u, d = chosen, slack(coef, chosen)
         return FilterSolution(u, d, STATUS_OPTIMAL, time.perf_counter() - start)

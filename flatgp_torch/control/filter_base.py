@@ -22,9 +22,12 @@ from numpy.typing import ArrayLike, NDArray
 from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch.control.affine_form import AffineForm, SingleInputForm
 from flatgp_torch.control.filter_coefficients import (
+    INPUT_EFFECT_MIN,
     FilterCoefficients,
     clf_excess,
     filter_coefficients,
+    flat_choice,
+    tracking_objective,
 )
 from flatgp_torch.control.settings import FilterSettings
 
@@ -73,8 +76,9 @@ class FilterSolution:
 
 
 def clipped_closed_form(coef: FilterCoefficients, u_min: Any, u_max: Any, xp: Any) -> Any:
-    """The closed form of eq. (14) clipped to the bounds, or 0 clipped if it is not finite."""
-    closed_form = -coef.qb / (2.0 * xp.where(coef.qa > 0.0, coef.qa, math.nan))
+    """The closed form of eq. (14) clipped to the bounds, or 0 clipped if it is not finite (or
+    :math:`q_a` is below :data:`~flatgp_torch.control.filter_coefficients.INPUT_EFFECT_MIN`)."""
+    closed_form = -coef.qb / (2.0 * xp.where(coef.qa >= INPUT_EFFECT_MIN, coef.qa, math.nan))
     target = xp.where(xp.isfinite(closed_form), closed_form, 0.0)
     return xp.minimum(xp.maximum(target, u_min), u_max)
 
@@ -183,7 +187,12 @@ class OneStepFilter(abc.ABC):
         """The solution for finite ``coef``; ``start`` is the ``perf_counter`` at the call."""
 
     def _fallback(self, coef: FilterCoefficients, status: str, start: float) -> FilterSolution:
-        """The clipped closed form of (14) and the slack it needs (NaN for non-finite data)."""
+        """The clipped closed form of (14) (the clipped 0 if that tracks as well to rounding,
+        :func:`~flatgp_torch.control.filter_coefficients.flat_choice`) and the slack it needs (NaN
+        for non-finite data)."""
         u = float(clipped_closed_form(coef, self.u_min, self.u_max, SCALAR_MATH))
-        d = slack(coef, u) if all_finite(coef, SCALAR_MATH) else math.nan
+        if not all_finite(coef, SCALAR_MATH):
+            return FilterSolution(u, math.nan, status, time.perf_counter() - start)
+        u = flat_choice(coef, u, self.u_min, self.u_max, SCALAR_MATH, tracking_objective)
+        d = slack(coef, u)
         return FilterSolution(u, d, status, time.perf_counter() - start)

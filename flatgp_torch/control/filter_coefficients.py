@@ -18,6 +18,7 @@ of the PSD-projected :math:`\Sigma`. Every function takes ``xp``: numpy for arra
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -25,15 +26,29 @@ import numpy as np
 from flatgp_torch._psd import project_psd_2x2
 
 __all__ = [
+    "FLAT_TOLERANCE",
+    "INPUT_EFFECT_MIN",
     "FilterCoefficients",
     "clf_excess",
     "determinant_2x2",
     "filter_coefficients",
     "filter_objective",
+    "flat_choice",
     "residuals",
     "sqrt_factor_2x2",
+    "tracking_objective",
 ]
 
+INPUT_EFFECT_MIN = float(np.finfo(np.float64).tiny)
+r"""The smallest curvature :math:`q_a` (for several inputs: :math:`\operatorname{tr} Q`) that counts
+as an effect of the input. Below the smallest normal float the curvature has lost its precision
+(a subnormal carries fewer than 53 bits) and the minimiser :math:`-q_b / (2 q_a)` is rounding
+noise (:math:`\Sigma = 5 \cdot 10^{-324} I` with :math:`c_1 = 10^{-200}` gave :math:`u \approx
+10^{123}` unbounded); the problem is then one of no input effect, as :math:`q_a = 0`."""
+FLAT_TOLERANCE = 64.0 * float(np.finfo(np.float64).eps)
+r"""Objective values within this relative distance are equal to rounding: a flat objective (many
+minimisers) without finite bounds then returns the clipped 0 if it is among the optimal inputs
+(:func:`flat_choice`)."""
 _SINGULAR_TOL = 16.0 * float(np.finfo(np.float64).eps)
 _CANCELLATION = 2.0**-10
 _VELTKAMP = 2.0**27 + 1.0
@@ -175,7 +190,45 @@ def clf_excess(coef: FilterCoefficients, u: Any, xp: Any) -> Any:
     return coef.k * u + coef.s * _sigma(coef, u, xp) + coef.g0
 
 
+def flat_choice(
+    coef: FilterCoefficients,
+    u: Any,
+    u_min: Any,
+    u_max: Any,
+    xp: Any,
+    objective: Callable[[FilterCoefficients, Any, Any], Any] | None = None,
+) -> Any:
+    r"""``u``, or 0 clipped to the bounds if that is as good to rounding (:data:`FLAT_TOLERANCE`).
+
+    A flat objective has many minimisers; solvers then disagree on ``u`` (an interior-point
+    method stops anywhere in the flat valley, the exact solver at the minimiser of a curvature at
+    the rounding level) while agreeing on :math:`J`. Of the optimal inputs the control engineer
+    wants a bounded, small one: the clipped 0 when :math:`J(0) \le J(u) (1 + \text{tol})`. By
+    convexity the whole segment between them is then optimal to rounding. Only for a problem
+    with an infinite bound (the bound-free problem, where a flat objective let the solvers
+    return inputs like :math:`10^{82}`): in a box every answer is bounded and a solver's exact
+    bound solution stands, however little it gains over the clipped 0. And only for a move of at
+    least one unit of the input: the objective then changes by less than its rounding per unit
+    of input, a flat valley; a smaller move is the rounding of one minimiser, not a choice
+    between many, and the solver's answer (an exact bound solution, say) stands. ``objective`` is
+    :func:`filter_objective` (default) or, for a fallback input, :func:`tracking_objective`.
+    """
+    boxed = xp.isfinite(u_min) & xp.isfinite(u_max)
+    if xp.all(boxed):  # the bounds already keep every answer bounded: the solver's stands
+        return u
+    objective = filter_objective if objective is None else objective
+    zero = xp.minimum(xp.maximum(0.0, u_min), u_max)
+    best = objective(coef, u, xp)
+    flat = objective(coef, zero, xp) <= best + FLAT_TOLERANCE * abs(best)
+    return xp.where(xp.logical_not(boxed) & flat & (abs(u - zero) >= 1.0), zero, u)
+
+
+def tracking_objective(coef: FilterCoefficients, u: Any, xp: Any) -> Any:
+    r""":math:`q(u) = q_a u^2 + q_b u + q_c`, the objective (14) without the CLF penalty (``xp`` unused)."""
+    return (coef.qa * u + coef.qb) * u + coef.qc
+
+
 def filter_objective(coef: FilterCoefficients, u: Any, xp: Any) -> Any:
     r""":math:`J(u) = q(u) + \rho \max(g(u), 0)^2`, the filter objective at the optimal slack."""
     excess = xp.maximum(clf_excess(coef, u, xp), 0.0)
-    return (coef.qa * u + coef.qb) * u + coef.qc + coef.rho * excess * excess
+    return tracking_objective(coef, u, xp) + coef.rho * excess * excess

@@ -61,6 +61,7 @@ from flatgp_torch.control.filter_base import (
     STATUS_OPTIMAL,
     FilterSolution,
 )
+from flatgp_torch.control.filter_coefficients import FLAT_TOLERANCE, INPUT_EFFECT_MIN
 from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem
 from flatgp_torch.control.multi_input_direct import DirectFilterProblem
 from flatgp_torch.control.multi_input_problem import (
@@ -159,6 +160,9 @@ class MultiInputFilter:
         self.beta_half, self.rho = settings.beta_half, settings.rho
         self.chance = chance if chance is not None and len(chance) else None
         self.method = method
+        self._zero = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
+        self._zero_x = np.concatenate(([1.0], self._zero))
+        self._boxed = bool(np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all())
         self._reduction = FilterReduction(
             self.p, self.m, beta_half=self.beta_half, rho=self.rho, chance=self.chance
         )
@@ -264,24 +268,25 @@ class MultiInputFilter:
         data = self._reduction.reduce(c, sigma, v_des, v_nom, w, h, z)
         if not data.is_finite():
             return self._nonfinite(start)
-        if not np.trace(data.hessian) > 0.0:
-            return self._fallback(data, FALLBACK_NO_INPUT_EFFECT, start)
+        if not data.hessian.trace() >= INPUT_EFFECT_MIN:
+            return self._result(data, self._zero.copy(), FALLBACK_NO_INPUT_EFFECT, start)
         if self.method == "direct":
             free = _free_minimiser(data, self.u_min, self.u_max)
             if free is not None:
-                return self._result(data, free, STATUS_OPTIMAL, start)
+                return self._result(data, free, STATUS_OPTIMAL, start, optimal=True)
         failure = ""
         for attempt, settings in enumerate(self._attempts):
             u, label = self._problem.run(data, self.u_min, self.u_max, settings)
             if u is None:
                 failure = label
                 continue
-            return self._result(data, u, label + (RETRIED_SUFFIX if attempt else ""), start)
+            status = label + (RETRIED_SUFFIX if attempt else "")
+            return self._result(data, u, status, start, optimal=True)
         return self._fallback(data, failure, start)
 
     def _nonfinite(self, start: float) -> MultiInputSolution:
         """Non-finite data: the input 0 clipped to the bounds, every slack NaN."""
-        u = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
+        u = self._zero.copy()
         chance_slacks = np.full(self._reduction.rows - 1, math.nan)
         elapsed = time.perf_counter() - start
         return MultiInputSolution(
@@ -292,14 +297,41 @@ class MultiInputFilter:
         return self._result(data, fallback_input(data, self.u_min, self.u_max), status, start)
 
     def _result(
-        self, data: FilterData, u: FloatArray, status: str, start: float
+        self, data: FilterData, u: FloatArray, status: str, start: float, optimal: bool = False
     ) -> MultiInputSolution:
-        """Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs."""
+        r"""Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs.
+
+        ``u`` is replaced by the clipped 0 when that is as good to rounding (a flat objective, as
+        :func:`~flatgp_torch.control.filter_coefficients.flat_choice`): for an ``optimal`` ``u``
+        on the filter objective :math:`J` (first the cheap lower bound :math:`x_0^\top G x_0` of
+        :math:`J(0)`), for a fallback on the tracking objective :math:`x^\top G x`; only with an
+        infinite bound, as there.
+        """
         u = np.minimum(np.maximum(u, self.u_min), self.u_max)
         slacks = np.maximum(data.excess(u), 0.0)
+        if not self._boxed:
+            u, slacks = self._flat_choice(data, u, slacks, optimal)
         return MultiInputSolution(
             u, float(slacks[0]), status, time.perf_counter() - start, chance_slacks=slacks[1:]
         )
+
+    def _flat_choice(
+        self, data: FilterData, u: FloatArray, slacks: FloatArray, optimal: bool
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(u, slacks)`` or, if it is as good to rounding, the clipped 0 and its slacks."""
+        x = np.concatenate(([1.0], u))
+        value = float(x @ data.gram @ x)
+        if optimal:
+            value += float(data.weights @ (slacks * slacks))
+        limit = value + FLAT_TOLERANCE * abs(value)
+        far = float(np.abs(u - self._zero).max()) >= 1.0  # a flat valley, as flat_choice
+        if (
+            far
+            and self._zero_x @ data.gram @ self._zero_x <= limit
+            and (not optimal or data.objective(self._zero) <= limit)
+        ):
+            return self._zero.copy(), np.maximum(data.excess(self._zero), 0.0)
+        return u, slacks
 
 
 def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray | None:

@@ -85,7 +85,7 @@ class FilterData:
         weights: ``(J + 1,)`` slack weights :math:`\rho, \rho_1, \dots, \rho_J`.
     """
 
-    __slots__ = ("_buffer", "cone_gram", "gram", "linear", "weights")
+    __slots__ = ("_buffer", "_u_diagonal", "_x", "cone_gram", "gram", "linear", "weights")
 
     def __init__(self, num_inputs: int, rows: int, weights: FloatArray) -> None:
         width = num_inputs + 1
@@ -95,6 +95,8 @@ class FilterData:
         self.linear = self._buffer[sizes[0] : sizes[1]].reshape(rows, width)
         self.cone_gram = self._buffer[sizes[1] :].reshape(rows, width, width)
         self.weights = np.array(weights, dtype=np.float64)
+        self._x = np.ones(width)  # [1, u], rewritten by excess
+        self._u_diagonal = (width + 1) * np.arange(1, width)  # flat indices of S_uu's diagonal
 
     @property
     def hessian(self) -> FloatArray:
@@ -112,8 +114,10 @@ class FilterData:
 
     def excess(self, u: FloatArray) -> FloatArray:
         r""":math:`e_r(u) = \kappa_r \cdot x + \sqrt{x^\top S_r x}` of every row, shape ``(J + 1,)``."""
-        x = np.concatenate(([1.0], u))
-        return self.linear @ x + np.sqrt(np.maximum((self.cone_gram @ x) @ x, 0.0))
+        x = self._x
+        x[1:] = u
+        variance = (self.cone_gram @ x) @ x
+        return self.linear @ x + np.sqrt(np.maximum(variance, 0.0, out=variance), out=variance)
 
     def objective(self, u: FloatArray) -> float:
         r"""The filter objective at the optimal slacks: :math:`x^\top G x + \sum_r \rho_r \max(e_r, 0)^2`."""
@@ -148,8 +152,9 @@ class FilterData:
         rows, width = self.linear.shape
         linear = np.empty((rows, width)) if linear is None else linear
         factors = np.empty((rows, width, width)) if factors is None else factors
-        dependence = np.einsum("rii->r", self.cone_gram[:, 1:, 1:])
-        dependence += np.einsum("ri,ri->r", self.linear[:, 1:], self.linear[:, 1:])
+        kappa_u = self.linear[:, 1:]
+        dependence = self.cone_gram.reshape(rows, -1)[:, self._u_diagonal].sum(axis=1)
+        dependence += (kappa_u * kappa_u).sum(axis=1)
         scale2 = dependence.tolist()
         for r, size2 in enumerate(scale2):
             if size2 > 0.0:

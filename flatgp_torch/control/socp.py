@@ -82,6 +82,7 @@ from flatgp_torch.control.filter_coefficients import (
     FilterCoefficients,
     clf_excess,
     filter_coefficients,
+    flat_choice,
 )
 from flatgp_torch.control.settings import FilterMethod, FilterSettings
 
@@ -216,6 +217,9 @@ def solve_filter_batch(
         fallback_d = np.maximum(clf_excess(coef, fallback_u, np), 0.0)
         usable = FilterCoefficients(*(np.where(finite, x, 1.0) if np.ndim(x) else x for x in coef))
         u, d, code = minimise(usable, u_min, u_max, np)
+        chosen = flat_choice(usable, u, u_min, u_max, np)
+        d = np.where(chosen != u, np.maximum(clf_excess(usable, chosen, np), 0.0), d)
+        u = chosen
     use_fallback = ~finite | (code != CODE_OPTIMAL)
     u = np.where(use_fallback, fallback_u, u)
     d = np.where(finite, np.where(use_fallback, fallback_d, d), np.nan)

@@ -13,13 +13,18 @@ GPs are independent, so at a flat state :math:`z` the posterior of :math:`v` is
 with :math:`(c_i, \Sigma_i)` the affine form of output :math:`i`
 (:class:`~flatgp_torch.gp.posterior.AffinePosterior`). :meth:`MultiOutputPosterior.affine_form`
 stacks them: ``c (..., p, m + 1)`` and ``Sigma (..., p, m + 1, m + 1)``, the contract of
-DESIGN §5 that the multi-input filter reads. :func:`load_posterior` loads a file of one output
+DESIGN §5 that the multi-input filter reads. One query of exact posteriors with the same number
+of training points (at most the size where a dense product beats a triangular one) is one
+computation for all outputs (:class:`_StackedQuery`): the kernel vectors of every block of
+every output at once, one batched product :math:`W_i = L_i^{-1} [k_{i,0}, \dots, k_{i,m}]`
+and one batched Gram matrix :math:`W_i^\top W_i`, no per-output loop. :func:`load_posterior` loads a file of one output
 (returning today's :class:`~flatgp_torch.gp.posterior.AffinePosterior`, shapes unchanged) or of
 several (:mod:`~flatgp_torch.gp.multi_output_file`). numpy, scipy and safetensors only.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -28,14 +33,84 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from flatgp_torch._psd import project_psd
 from flatgp_torch.control.affine_form import AffineForm
 from flatgp_torch.gp.multi_output_file import read_multi_output_file
-from flatgp_torch.gp.posterior import AffinePosterior, PriorMean, posterior_from_contents
+from flatgp_torch.gp.np_kernels import profile_of_squared_distance
+from flatgp_torch.gp.posterior import (
+    DENSE_PRODUCT_MAX_N,
+    AffinePosterior,
+    PriorMean,
+    QueryParts,
+    posterior_from_contents,
+)
 from flatgp_torch.gp.posterior_file import PosteriorFileError, decode_posterior, read_payload
 
 __all__ = ["MultiOutputPosterior", "load_posterior"]
 
 FloatArray = NDArray[np.float64]
+
+
+class _StackedQuery:
+    r"""One query of several exact posteriors of the same ``N`` as one computation (module docstring).
+
+    The blocks of all outputs are stacked (``(sum_i K_i, n, N)`` scaled training inputs, the
+    :math:`L_i^{-\top}` as one C-ordered ``(p, N, N)`` array), so a query is a dozen numpy
+    operations whatever ``p``; it gives each output's
+    :meth:`~flatgp_torch.gp.posterior.AffinePosterior.affine_form` to rounding.
+    """
+
+    def __init__(self, parts: Sequence[QueryParts]) -> None:
+        offsets = np.cumsum([0] + [len(part.block_profiles) for part in parts])
+        profiles = [name for part in parts for name in part.block_profiles]
+        self._p, self._width = len(parts), len(parts[0].mean_offset)
+        self._inverse_lengthscales = np.concatenate([part.inverse_lengthscales for part in parts])
+        self._scaled_train = np.concatenate([part.scaled_train for part in parts])
+        self._profile_blocks = [
+            (name, [k for k, other in enumerate(profiles) if other == name])
+            for name in sorted(set(profiles))
+        ]
+        self._row_block = np.concatenate(
+            [part.row_block + offset for part, offset in zip(parts, offsets, strict=False)]
+        )
+        self._row_weight = np.concatenate([part.row_weight for part in parts])
+        self._inverse_factor_t = np.stack([part.inverse_factor.T for part in parts])
+        self._weights = np.stack([part.weights for part in parts])[:, :, None]
+        self._mean_offset = np.stack([part.mean_offset for part in parts])
+        self._prior_covariance = np.stack([part.prior_covariance for part in parts])
+        self._prior_means = [
+            (i, part.prior_mean_of_floats)
+            for i, part in enumerate(parts)
+            if part.prior_mean_of_floats is not None
+        ]
+
+    def affine_form(self, z: FloatArray) -> AffineForm:
+        """``c (p, m + 1)`` and ``Sigma (p, m + 1, m + 1)`` at one finite ``z (n,)``."""
+        diff = self._scaled_train - (self._inverse_lengthscales * z)[:, :, None]
+        np.square(diff, out=diff)
+        r2 = diff.sum(axis=1)  # (blocks, N)
+        if len(self._profile_blocks) == 1:
+            profiles = profile_of_squared_distance(self._profile_blocks[0][0], r2)
+        else:
+            for name, blocks in self._profile_blocks:
+                r2[blocks] = profile_of_squared_distance(name, r2[blocks])
+            profiles = r2
+        rows = profiles[self._row_block]
+        rows *= self._row_weight
+        rows = rows.reshape(self._p, self._width, -1)
+        whitened = np.matmul(rows, self._inverse_factor_t)
+        c = np.matmul(rows, self._weights)[:, :, 0]
+        c += self._mean_offset
+        if self._prior_means:
+            components = z.tolist()
+            for i, prior_mean in self._prior_means:
+                alpha_hat, beta_hat = prior_mean(components)
+                c[i, 0] += alpha_hat
+                c[i, 1:] += beta_hat
+        sigma = self._prior_covariance - np.matmul(whitened, whitened.transpose(0, 2, 1))
+        sigma += sigma.transpose(0, 2, 1)
+        sigma *= 0.5  # exactly symmetric, as the SYRK of one output's query
+        return AffineForm(c, project_psd(sigma))
 
 
 class MultiOutputPosterior:
@@ -56,6 +131,10 @@ class MultiOutputPosterior:
             raise ValueError(f"the outputs differ in (state_dim, num_inputs): {sorted(shapes)}")
         self.outputs = tuple(outputs)
         self._metadata = dict(metadata or {})
+        parts = [getattr(output, "query_parts", lambda: None)() for output in self.outputs]
+        sizes = {part.weights.shape[0] for part in parts if part is not None}
+        stackable = None not in parts and len(sizes) == 1 and max(sizes) <= DENSE_PRODUCT_MAX_N
+        self._stacked = _StackedQuery(parts) if stackable else None  # type: ignore[arg-type]
 
     @property
     def state_dim(self) -> int:
@@ -83,6 +162,10 @@ class MultiOutputPosterior:
         Output :math:`i` has mean :math:`c_i^\top \bar u` and variance
         :math:`\bar u^\top \Sigma_i \bar u`.
         """
+        if self._stacked is not None:
+            query = np.asarray(z, dtype=np.float64)
+            if query.shape == (self.state_dim,) and all(map(math.isfinite, query.tolist())):
+                return self._stacked.affine_form(query)
         forms = [output.affine_form(z) for output in self.outputs]
         return AffineForm(
             np.stack([form.c for form in forms], axis=-2),

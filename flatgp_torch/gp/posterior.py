@@ -42,7 +42,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -65,17 +65,46 @@ from flatgp_torch.gp.prior_mean import (
     single_query_prior_mean,
 )
 
-__all__ = ["AffinePosterior", "PriorMean", "load_posterior", "posterior_from_contents"]
+__all__ = [
+    "AffinePosterior",
+    "PriorMean",
+    "QueryParts",
+    "load_posterior",
+    "posterior_from_contents",
+]
 
 FloatArray = NDArray[np.float64]
 
 #: Up to this many training points the factor fits in cache and a dense matmul beats TRMM.
-_DENSE_PRODUCT_MAX_N = 512
+DENSE_PRODUCT_MAX_N = 512
 #: Bytes of each (m + 1) x B x N temporary of a batched query: chunks of queries small enough
 #: for the element-wise kernel work to stay in cache (measured: 2 MiB beats 32 MiB by ~1.5x).
 _BATCH_CHUNK_BYTES = 2 * 2**20
 #: ...but at least this many queries per chunk, so that TRMM stays BLAS-3 efficient at large N.
 _BATCH_CHUNK_MIN_ROWS = 128
+
+
+class QueryParts(NamedTuple):
+    r"""What a query of an exact :class:`AffinePosterior` reads, for queries of several posteriors at once.
+
+    ``K`` block kernels (:math:`k_\alpha`, then the :math:`k_\beta`), ``N`` training points:
+    ``inverse_lengthscales (K, n)``, ``scaled_train (K, n, N)``, ``block_profiles`` (``K`` names),
+    ``row_block (m + 1,)`` and ``row_weight (m + 1, N)`` (kernel vector :math:`r` is the profile
+    of block ``row_block[r]`` times ``row_weight[r]``), ``inverse_factor (N, N)`` :math:`L^{-1}`,
+    ``weights (N,)``, ``mean_offset (m + 1,)``, ``prior_covariance (m + 1, m + 1)`` and the
+    one-query prior mean (or ``None``).
+    """
+
+    inverse_lengthscales: FloatArray
+    scaled_train: FloatArray
+    block_profiles: tuple[str, ...]
+    row_block: NDArray[np.intp]
+    row_weight: FloatArray
+    inverse_factor: FloatArray
+    weights: FloatArray
+    mean_offset: FloatArray
+    prior_covariance: FloatArray
+    prior_mean_of_floats: Any
 
 
 class AffinePosterior:
@@ -164,6 +193,7 @@ class AffinePosterior:
             for profile in profiles
         ]
         self._rows_are_blocks = self._row_block.tolist() == list(range(len(blocks)))
+        self._block_profiles = tuple(block.profile for block in blocks)
         self._weights = np.ascontiguousarray(weights, dtype=np.float64)
         self._inverse_factor = _lower_triangular_inverse(cholesky_factor)
         self._mean_offset = np.zeros(num_inputs + 1)
@@ -194,6 +224,16 @@ class AffinePosterior:
     def metadata(self) -> dict[str, Any]:
         """The file's JSON metadata (schema, kernel spec, mean spec, user metadata, ...)."""
         return self._metadata
+
+    def query_parts(self) -> QueryParts | None:
+        """The :class:`QueryParts` of an exact posterior; ``None`` for a sparse one."""
+        if self._variational_factor is not None:
+            return None
+        return QueryParts(
+            self._inverse_lengthscales, self._scaled_train, self._block_profiles,
+            self._row_block, self._row_weight, self._inverse_factor, self._weights,
+            self._mean_offset, self._prior_covariance, self._prior_mean_of_floats,
+        )  # fmt: skip
 
     def affine_form(self, z: ArrayLike) -> AffineForm:
         r"""The :class:`~flatgp_torch.control.affine_form.AffineForm` ``(c, Sigma)`` at ``z``.
@@ -282,7 +322,7 @@ class AffinePosterior:
 
     def _whiten(self, rows: FloatArray) -> FloatArray:
         r""":math:`(L^{-1} k)^\top` of C-ordered ``rows (R, N)``, one BLAS product, C-ordered ``(R, N)``."""
-        if self.num_train <= _DENSE_PRODUCT_MAX_N:
+        if self.num_train <= DENSE_PRODUCT_MAX_N:
             return rows @ self._inverse_factor.T  # L^{-1} is Fortran-ordered: its .T is C-ordered
         return dtrmm(1.0, self._inverse_factor, rows.T, lower=1).T
 
