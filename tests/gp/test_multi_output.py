@@ -188,3 +188,52 @@ def test_chunks_of_problems_equal_fits_alone(rng, monkeypatch) -> None:
             np.testing.assert_allclose(
                 batched[name].detach().numpy(), parameter.detach().numpy(), rtol=1e-8, atol=1e-10
             )
+
+
+def _numpy_posterior(rng, z, u, profiles, shared_beta, prior_mean=None):
+    """An exact AffinePosterior of random hyperparameters (numpy only) on ``(z, u)``."""
+    from flatgp_torch.gp.np_kernels import StationaryKernel
+
+    def kernel(profile):
+        return StationaryKernel(
+            profile, rng.uniform(0.5, 2.0, z.shape[1]), rng.uniform(0.5, 2), None
+        )
+
+    alpha = kernel(profiles[0])
+    betas = [kernel(profiles[1])] if shared_beta else [kernel(p) for p in profiles[1:]]
+    gram = alpha.gram(z, z)
+    for j in range(u.shape[1]):
+        gram += u[:, j, None] * betas[0 if shared_beta else j].gram(z, z) * u[None, :, j]
+    gram += 1e-2 * np.eye(len(z))
+    return AffinePosterior(
+        train_inputs=np.column_stack([z, u]), weights=rng.normal(size=len(z)),
+        cholesky_factor=np.linalg.cholesky(gram), alpha_kernel=alpha, beta_kernels=betas,
+        num_inputs=u.shape[1], mean_constant=0.3, prior_mean=prior_mean,
+    )  # fmt: skip
+
+
+def test_one_query_of_all_outputs_at_once_equals_each_output(rng) -> None:
+    """The stacked one-state query (one kernel evaluation and one batched product for all
+    outputs; mixed profiles, shared and per-input beta kernels, a prior mean on one output)
+    equals each output's own affine_form, which the tests above hold to gpytorch."""
+    z, u = rng.uniform(-1, 1, (30, NUM_FLAT)), rng.normal(size=(30, M))
+    outputs = [
+        _numpy_posterior(rng, z, u, ("rbf", "matern52"), True, _numpy_prior_mean),
+        _numpy_posterior(rng, z, u, ("matern32", "rbf", "matern12"), False),
+    ]
+    posterior = MultiOutputPosterior(outputs)
+    assert posterior._stacked is not None  # the path under test
+    for query in rng.uniform(-1.5, 1.5, (20, NUM_FLAT)):
+        c, sigma = posterior.affine_form(query)
+        for i, output in enumerate(outputs):
+            c_i, sigma_i = output.affine_form(query)
+            np.testing.assert_allclose(c[i], c_i, rtol=1e-12, atol=1e-13)
+            np.testing.assert_allclose(sigma[i], sigma_i, rtol=1e-10, atol=1e-13)
+        np.testing.assert_array_equal(sigma, np.swapaxes(sigma, -1, -2))
+    uneven = MultiOutputPosterior(
+        [outputs[0], _numpy_posterior(rng, z[:20], u[:20], ("rbf",) * 2, True)]
+    )
+    assert uneven._stacked is None  # different N: one query per output, same contract
+    assert uneven.affine_form(z[0]).c.shape == (2, M + 1)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        posterior.affine_form(np.full(NUM_FLAT, np.nan))
