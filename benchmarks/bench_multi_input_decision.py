@@ -33,7 +33,6 @@ import importlib
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -110,20 +109,47 @@ def cvxpygen_problem(directory: Path) -> Any:
         ) -> tuple[np.ndarray | None, str]:
             linear, factors, weights = data.scaled_rows()
             updated = getattr(module, f"{prefix}cpg_updated")()
-            for name in ("weights", "cost_factor", "factor_0", "linear", "u_min", "u_max"):
-                setattr(updated, name, True)
             parameters = getattr(module, f"{prefix}cpg_params")()
-            parameters.weights = weights.tolist()
-            parameters.cost_factor = data.cost_factor().ravel(order="F").tolist()
-            parameters.factor_0 = factors[0].ravel(order="F").tolist()
-            parameters.linear = linear.ravel(order="F").tolist()
-            parameters.u_min, parameters.u_max = u_min.tolist(), u_max.tolist()
+            values = {
+                "weights": weights, "cost_factor": data.cost_factor(), "factor_0": factors[0],
+                "linear": linear, "u_min": u_min, "u_max": u_max,
+            }  # fmt: skip
+            for name, value in values.items():  # as cvxpygen's own cpg_solve: column-major
+                setattr(updated, name, True)
+                flat = value.ravel(order="F")
+                setattr(parameters, name, flat.item() if flat.size == 1 else flat.tolist())
             result = module.solve(updated, parameters)
             u = np.array(result.cpg_prim.u)
             ok = np.isfinite(u).all()
             return (u, STATUS_OPTIMAL) if ok else (None, FALLBACK_NONFINITE_SOLUTION)
 
     return CvxpygenProblem()
+
+
+def timed_step(
+    name: str,
+    data: Any,
+    query: np.ndarray,
+    multi: MultiOutputPosterior,
+    single: AffinePosterior,
+    solver: MultiInputFilter | None,
+    scalar: ExactFilter,
+) -> tuple[float, bool]:
+    """Wall time and fallback of one decision of path ``name`` at flat state ``query``."""
+    start = time.perf_counter()
+    if name == "scalar exact":
+        form = single.affine_form(query).single_input()
+        solution = scalar.solve_form(
+            form, v_des=float(data.v_des[0]), v_nom=float(data.v_nom[0]), w=float(data.w[0]),
+            h=data.h,
+        )  # fmt: skip
+        return time.perf_counter() - start, bool(solution.fallback)
+    c, sigma = multi.affine_form(query)
+    if solver is None:  # "query alone"
+        return time.perf_counter() - start, False
+    solve = solver.solve if name.endswith("solve") else solver.solve_form
+    solution = solve(c, sigma, v_des=data.v_des, v_nom=data.v_nom, w=data.w, h=data.h)
+    return time.perf_counter() - start, bool(solution.fallback)
 
 
 def decision(steps: int, num_train: int, seed: int, cvxpygen: Path | None) -> None:
@@ -151,38 +177,15 @@ def decision(steps: int, num_train: int, seed: int, cvxpygen: Path | None) -> No
             filters["cvxpygen"]._problem = cvxpygen_problem(cvxpygen)  # the generated solver
         scalar = ExactFilter(u_min=float(bounds["u_min"][0]), u_max=float(bounds["u_max"][0]))
 
-        def step(name: str) -> Callable[[int], tuple[float, bool]]:
-            solver = filters.get(name.split(",")[0])
-
-            def run(k: int) -> tuple[float, bool]:
-                data = steps_data[k]
-                start = time.perf_counter()
-                if name == "scalar exact":
-                    form = single.affine_form(queries[k]).single_input()
-                    solution = scalar.solve_form(
-                        form, v_des=float(data.v_des[0]), v_nom=float(data.v_nom[0]),
-                        w=float(data.w[0]), h=data.h,
-                    )  # fmt: skip
-                elif name == "query alone":
-                    multi.affine_form(queries[k])
-                    return time.perf_counter() - start, False
-                else:
-                    c, sigma = multi.affine_form(queries[k])
-                    solve = solver.solve if name.endswith("solve") else solver.solve_form
-                    solution = solve(c, sigma, v_des=data.v_des, v_nom=data.v_nom, w=data.w,
-                                     h=data.h)  # fmt: skip
-                return time.perf_counter() - start, bool(solution.fallback)
-
-            return run
-
         names = ["direct", "direct, solve", "clarabel", *(["cvxpygen"] * (cvxpygen is not None))]
         names += ["query alone", "scalar exact"]
-        runs = [step(name) for name in names]
-        times = {name: [] for name in names}
+        times: dict[str, list[float]] = {name: [] for name in names}
         fallbacks = dict.fromkeys(names, 0)
         for k in range(steps):
-            for name, run in zip(names, runs, strict=True):
-                elapsed, fallback = run(k)
+            for name in names:
+                solver = filters.get(name.split(",")[0])
+                paths = (multi, single, solver, scalar)
+                elapsed, fallback = timed_step(name, steps_data[k], queries[k], *paths)
                 times[name].append(elapsed * 1e6)
                 fallbacks[name] += fallback
         medians = {name: float(np.median(record)) for name, record in times.items()}
