@@ -19,7 +19,10 @@ with :math:`w = B^\top P e`, :math:`h = e^\top (S - c_3 P) e` (independent GPs:
 :mod:`~flatgp_torch.control.chance_constraints`. For ``p = m = 1`` without chance constraints
 this is the scalar filter of :mod:`~flatgp_torch.control.socp`.
 
-Two paths return the same :class:`MultiInputSolution`:
+A control loop builds one :class:`MultiInputFilter` and calls :meth:`MultiInputFilter.solve_form`
+with the posterior's ``affine_form`` per step (no shape checks, no projection, one reused data
+reduction); :meth:`MultiInputFilter.solve` validates and projects first. Two paths return the
+same :class:`MultiInputSolution`:
 
 * ``method="clarabel"``: the reference, a DPP cvxpy problem built once per structure and
   solved by Clarabel (:mod:`~flatgp_torch.control.multi_input_cvxpy`);
@@ -32,7 +35,11 @@ Statuses as in :mod:`~flatgp_torch.control.socp`: ``optimal``, ``optimal_inaccur
 ``_retried`` variants (the solve repeated with ``equilibrate_enable=False`` after a failure) and
 ``fallback:<reason>`` (``nonfinite_input``: NaN or infinity in the data, the input is then 0
 clipped to the bounds and every slack NaN; ``no_input_effect`` when :math:`u` changes no
-prediction, ``solver_error``, ``nonfinite_solution`` or the solver's own status). The fallback
+prediction, i.e. :math:`\operatorname{tr} Q` below
+:data:`~flatgp_torch.control.filter_coefficients.INPUT_EFFECT_MIN`, ``solver_error``,
+``nonfinite_solution`` or the solver's own status). Without finite bounds a flat objective
+returns the clipped 0 when it is optimal to rounding (as the scalar filter,
+:func:`~flatgp_torch.control.filter_coefficients.flat_choice`). The fallback
 input is the unconstrained minimiser clipped to the bounds
 (:func:`~flatgp_torch.control.multi_input_problem.fallback_input`); a fallback never raises, only
 malformed arguments raise ``ValueError``. The slacks reported are always those the returned input
