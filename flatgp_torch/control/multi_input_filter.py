@@ -19,7 +19,10 @@ with :math:`w = B^\top P e`, :math:`h = e^\top (S - c_3 P) e` (independent GPs:
 :mod:`~flatgp_torch.control.chance_constraints`. For ``p = m = 1`` without chance constraints
 this is the scalar filter of :mod:`~flatgp_torch.control.socp`.
 
-Two paths return the same :class:`MultiInputSolution`:
+A control loop builds one :class:`MultiInputFilter` and calls :meth:`MultiInputFilter.solve_form`
+with the posterior's ``affine_form`` per step (no shape checks, no projection, one reused data
+reduction); :meth:`MultiInputFilter.solve` validates and projects first. Two paths return the
+same :class:`MultiInputSolution`:
 
 * ``method="clarabel"``: the reference, a DPP cvxpy problem built once per structure and
   solved by Clarabel (:mod:`~flatgp_torch.control.multi_input_cvxpy`);
@@ -32,7 +35,11 @@ Statuses as in :mod:`~flatgp_torch.control.socp`: ``optimal``, ``optimal_inaccur
 ``_retried`` variants (the solve repeated with ``equilibrate_enable=False`` after a failure) and
 ``fallback:<reason>`` (``nonfinite_input``: NaN or infinity in the data, the input is then 0
 clipped to the bounds and every slack NaN; ``no_input_effect`` when :math:`u` changes no
-prediction, ``solver_error``, ``nonfinite_solution`` or the solver's own status). The fallback
+prediction, i.e. :math:`\operatorname{tr} Q` below
+:data:`~flatgp_torch.control.filter_coefficients.INPUT_EFFECT_MIN`, ``solver_error``,
+``nonfinite_solution`` or the solver's own status). Without finite bounds a flat objective
+returns the clipped 0 when it is optimal to rounding (as the scalar filter,
+:func:`~flatgp_torch.control.filter_coefficients.flat_choice`). The fallback
 input is the unconstrained minimiser clipped to the bounds
 (:func:`~flatgp_torch.control.multi_input_problem.fallback_input`); a fallback never raises, only
 malformed arguments raise ``ValueError``. The slacks reported are always those the returned input
@@ -50,7 +57,9 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dposv
 
+from flatgp_torch._psd import project_psd
 from flatgp_torch.control.chance_constraints import FlatStateChanceConstraints
 from flatgp_torch.control.filter_base import (
     FALLBACK_NO_INPUT_EFFECT,
@@ -59,14 +68,14 @@ from flatgp_torch.control.filter_base import (
     STATUS_OPTIMAL,
     FilterSolution,
 )
+from flatgp_torch.control.filter_coefficients import FLAT_TOLERANCE, INPUT_EFFECT_MIN
 from flatgp_torch.control.multi_input_cvxpy import CvxpyFilterProblem
 from flatgp_torch.control.multi_input_direct import DirectFilterProblem
 from flatgp_torch.control.multi_input_problem import (
     FilterData,
+    FilterReduction,
     FilterStructure,
     fallback_input,
-    filter_data,
-    row_excess,
 )
 from flatgp_torch.control.settings import FilterSettings
 
@@ -158,7 +167,13 @@ class MultiInputFilter:
         self.beta_half, self.rho = settings.beta_half, settings.rho
         self.chance = chance if chance is not None and len(chance) else None
         self.method = method
-        rows = 1 + (len(self.chance) if self.chance is not None else 0)
+        self._zero = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
+        self._zero_x = np.concatenate(([1.0], self._zero))
+        self._boxed = bool(np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all())
+        self._reduction = FilterReduction(
+            self.p, self.m, beta_half=self.beta_half, rho=self.rho, chance=self.chance
+        )
+        rows = self._reduction.rows
         structure: FilterStructure = (
             self.p, self.m, rows,
             tuple(np.isfinite(self.u_min).tolist()), tuple(np.isfinite(self.u_max).tolist()),
@@ -209,7 +224,10 @@ class MultiInputFilter:
         z: ArrayLike | None = None,
     ) -> MultiInputSolution:
         """Solve one step: ``c`` (p, m+1), ``Sigma`` (p, m+1, m+1), ``v_des``/``v_nom``/``w`` (p,),
-        ``h``, ``z`` the stacked flat state (required with chance constraints). Never raises on data."""
+        ``h``, ``z`` the stacked flat state (required with chance constraints). Never raises on data.
+
+        The shapes are checked and ``Sigma`` is symmetrised and projected onto the PSD cone
+        (:func:`~flatgp_torch._psd.project_psd`), then the step is :meth:`solve_form`'s."""
         start = time.perf_counter()
         c, sigma, v_des, v_nom, w, *state = self._arrays(c, Sigma, (v_des, v_nom, w), z)
         h = float(h)
@@ -217,55 +235,123 @@ class MultiInputFilter:
             math.isfinite(h)
             and all(np.isfinite(x).all() for x in (c, sigma, v_des, v_nom, w, *state))
         ):
-            u = np.minimum(np.maximum(0.0, self.u_min), self.u_max)
-            chance_slacks = np.full(len(self.chance) if self.chance is not None else 0, math.nan)
-            elapsed = time.perf_counter() - start
-            return MultiInputSolution(
-                u, math.nan, FALLBACK_NONFINITE_INPUT, elapsed, chance_slacks=chance_slacks
-            )
-        data = filter_data(
-            c, sigma, v_des=v_des, v_nom=v_nom, w=w, h=h, beta_half=self.beta_half,
-            rho=self.rho, chance=self.chance, z=state[0] if state else None,
-        )  # fmt: skip
-        if not np.trace(data.hessian) > 0.0:
-            return self._fallback(data, FALLBACK_NO_INPUT_EFFECT, start)
+            return self._nonfinite(start)
+        sigma = project_psd(0.5 * (sigma + np.swapaxes(sigma, -1, -2)))
+        return self._decide(start, c, sigma, v_des, v_nom, w, h, state[0] if state else None)
+
+    def solve_form(
+        self,
+        c: FloatArray,
+        Sigma: FloatArray,
+        *,
+        v_des: FloatArray,
+        v_nom: FloatArray,
+        w: FloatArray,
+        h: float,
+        z: FloatArray | None = None,
+    ) -> MultiInputSolution:
+        r""":meth:`solve` for trusted per-step values: no shape checks, no projection.
+
+        ``c`` ``(p, m+1)`` and ``Sigma`` ``(p, m+1, m+1)`` float64 arrays, ``Sigma`` symmetric PSD
+        (what :meth:`~flatgp_torch.gp.multi_output_posterior.MultiOutputPosterior.affine_form`
+        returns); ``v_des``, ``v_nom``, ``w`` float64 arrays of shape ``(p,)``; ``h`` a float;
+        ``z`` ``(n_z,)`` with chance constraints. Non-finite data still fall back
+        (``fallback:nonfinite_input``, detected on the reduced data); never raises on data.
+        """
+        return self._decide(time.perf_counter(), c, Sigma, v_des, v_nom, w, h, z)
+
+    def _decide(
+        self,
+        start: float,
+        c: FloatArray,
+        sigma: FloatArray,
+        v_des: FloatArray,
+        v_nom: FloatArray,
+        w: FloatArray,
+        h: float,
+        z: FloatArray | None,
+    ) -> MultiInputSolution:
+        """The one implementation behind :meth:`solve` and :meth:`solve_form`."""
+        data = self._reduction.reduce(c, sigma, v_des, v_nom, w, h, z)
+        if not data.is_finite():
+            return self._nonfinite(start)
+        if not data.hessian.trace() >= INPUT_EFFECT_MIN:
+            return self._result(data, self._zero.copy(), FALLBACK_NO_INPUT_EFFECT, start)
         if self.method == "direct":
             free = _free_minimiser(data, self.u_min, self.u_max)
             if free is not None:
-                return self._result(data, free, STATUS_OPTIMAL, start)
+                return self._result(data, free, STATUS_OPTIMAL, start, optimal=True)
         failure = ""
         for attempt, settings in enumerate(self._attempts):
             u, label = self._problem.run(data, self.u_min, self.u_max, settings)
             if u is None:
                 failure = label
                 continue
-            return self._result(data, u, label + (RETRIED_SUFFIX if attempt else ""), start)
+            status = label + (RETRIED_SUFFIX if attempt else "")
+            return self._result(data, u, status, start, optimal=True)
         return self._fallback(data, failure, start)
+
+    def _nonfinite(self, start: float) -> MultiInputSolution:
+        """Non-finite data: the input 0 clipped to the bounds, every slack NaN."""
+        u = self._zero.copy()
+        chance_slacks = np.full(self._reduction.rows - 1, math.nan)
+        elapsed = time.perf_counter() - start
+        return MultiInputSolution(
+            u, math.nan, FALLBACK_NONFINITE_INPUT, elapsed, chance_slacks=chance_slacks
+        )
 
     def _fallback(self, data: FilterData, status: str, start: float) -> MultiInputSolution:
         return self._result(data, fallback_input(data, self.u_min, self.u_max), status, start)
 
     def _result(
-        self, data: FilterData, u: FloatArray, status: str, start: float
+        self, data: FilterData, u: FloatArray, status: str, start: float, optimal: bool = False
     ) -> MultiInputSolution:
-        """Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs."""
+        r"""Clip ``u`` to the bounds (solvers meet them to tolerance) and attach the slacks it needs.
+
+        ``u`` is replaced by the clipped 0 when that is as good to rounding (a flat objective, as
+        :func:`~flatgp_torch.control.filter_coefficients.flat_choice`): for an ``optimal`` ``u``
+        on the filter objective :math:`J` (first the cheap lower bound :math:`x_0^\top G x_0` of
+        :math:`J(0)`), for a fallback on the tracking objective :math:`x^\top G x`; only with an
+        infinite bound, as there.
+        """
         u = np.minimum(np.maximum(u, self.u_min), self.u_max)
-        slacks = np.maximum(row_excess(data, u), 0.0)
+        slacks = np.maximum(data.excess(u), 0.0)
+        if not self._boxed:
+            u, slacks = self._flat_choice(data, u, slacks, optimal)
         return MultiInputSolution(
             u, float(slacks[0]), status, time.perf_counter() - start, chance_slacks=slacks[1:]
         )
 
+    def _flat_choice(
+        self, data: FilterData, u: FloatArray, slacks: FloatArray, optimal: bool
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(u, slacks)`` or, if it is as good to rounding, the clipped 0 and its slacks."""
+        x = np.concatenate(([1.0], u))
+        value = float(x @ data.gram @ x)
+        if optimal:
+            value += float(data.weights @ (slacks * slacks))
+        limit = value + FLAT_TOLERANCE * abs(value)
+        far = float(np.abs(u - self._zero).max()) >= 1.0  # a flat valley, as flat_choice
+        if (
+            far
+            and self._zero_x @ data.gram @ self._zero_x <= limit
+            and (not optimal or data.objective(self._zero) <= limit)
+        ):
+            return self._zero.copy(), np.maximum(data.excess(self._zero), 0.0)
+        return u, slacks
+
 
 def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray | None:
-    r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`)."""
-    try:
-        u = np.linalg.solve(data.hessian, -0.5 * data.gradient)
-    except (
-        np.linalg.LinAlgError
-    ):  # exactly singular: the minimiser is not unique, let the solver pick
+    r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`).
+
+    :math:`Q u = -G_{u0}` by Cholesky (LAPACK ``dposv``); ``None`` if :math:`Q` is not positive
+    definite (a singular :math:`Q`: the minimiser is not unique, the solver picks one).
+    """
+    _, u, info = dposv(data.hessian, -data.gram[1:, 0])
+    if info != 0:
         return None
     inside = bool(np.all((u >= u_min) & (u <= u_max)) and np.isfinite(u).all())
-    return u if inside and bool(np.all(row_excess(data, u) <= 0.0)) else None
+    return u if inside and bool(np.all(data.excess(u) <= 0.0)) else None
 
 
 def solve_multi_input_filter(
