@@ -10,16 +10,33 @@ r"""The losses :func:`~flatgp_torch.gp.fit.fit_gp` minimises, per data point and
 Each batch element gets only its own prior terms (unlike gpytorch's
 ``ExactMarginalLogLikelihood``, which adds the priors of *all* batch elements to each), so a
 batch of restarts is exactly a set of independent problems.
+
+Up to gpytorch's ``max_cholesky_size`` the exact loss is :class:`GaussianNll` of the dense
+covariance: with :math:`K = L L^\top` and :math:`a = K^{-1} r`, :math:`r = y - \mu`,
+
+.. math::
+
+    \ell = \tfrac12 r^\top a + \textstyle\sum_i \log L_{ii} + \tfrac N2 \log 2\pi, \qquad
+    \frac{\partial \ell}{\partial K} = \tfrac12 \big(K^{-1} - a a^\top\big), \qquad
+    \frac{\partial \ell}{\partial r} = a,
+
+so its backward pass is one ``cholesky_inverse`` instead of autograd through the Cholesky
+factorisation and the triangular solves (the same value and gradient, to rounding). A batch
+element whose covariance or residual is not finite gets a NaN loss and a zero gradient, without
+touching the others.
 """
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
+from typing import Any
 
 import gpytorch
 import torch
+from linear_operator.utils.cholesky import psd_safe_cholesky
 
-__all__ = ["ElboObjective", "ExactObjective", "Objective"]
+__all__ = ["ElboObjective", "ExactObjective", "GaussianNll", "Objective"]
 
 _FULL_DATA_CHUNK = 4096
 """Rows per chunk when the ELBO is evaluated on all the data (bounds the k(Z, X) block in memory)."""
@@ -31,6 +48,34 @@ def _log_prior(model: gpytorch.Module, batch: torch.Size) -> torch.Tensor | floa
         log_prior = prior.log_prob(closure(module))
         total = total + log_prior.reshape(*batch, -1).sum(dim=-1)
     return total
+
+
+class GaussianNll(torch.autograd.Function):
+    r""":math:`-\log \mathcal N(r; 0, K)` per batch element, with the analytic backward pass
+    above (the Cholesky factorisation honours gpytorch's ``cholesky_jitter`` settings)."""
+
+    @staticmethod
+    def forward(ctx: Any, covariance: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        finite = torch.isfinite(covariance).all(dim=(-1, -2)) & torch.isfinite(residual).all(-1)
+        if not bool(finite.all()):
+            eye = torch.eye(covariance.size(-1), dtype=covariance.dtype)
+            covariance = torch.where(finite[..., None, None], covariance, eye)
+            residual = torch.where(finite[..., None], residual, 0.0)
+        factor = psd_safe_cholesky(covariance)
+        weights = torch.cholesky_solve(residual.unsqueeze(-1), factor).squeeze(-1)
+        log_det = factor.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        value = 0.5 * (residual * weights).sum(-1) + log_det
+        value = value + 0.5 * residual.size(-1) * math.log(2 * math.pi)
+        ctx.save_for_backward(factor, weights, finite)
+        return torch.where(finite, value, torch.nan)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        factor, weights, finite = ctx.saved_tensors
+        grad = torch.where(finite, grad, 0.0)
+        outer = weights.unsqueeze(-1) * weights.unsqueeze(-2)
+        grad_covariance = 0.5 * (torch.cholesky_inverse(factor) - outer)
+        return grad[..., None, None] * grad_covariance, grad[..., None] * weights
 
 
 class Objective(ABC):
@@ -60,8 +105,12 @@ class ExactObjective(Objective):
 
     def full_loss(self, model: gpytorch.models.GP) -> torch.Tensor:
         train_x, train_y = model.train_inputs[0], model.train_targets
-        log_likelihood = model.likelihood(model(train_x)).log_prob(train_y)
-        return -(log_likelihood + _log_prior(model, log_likelihood.shape)) / train_y.size(-1)
+        marginal = model.likelihood(model(train_x))
+        if train_y.size(-1) <= gpytorch.settings.max_cholesky_size.value():
+            nll = GaussianNll.apply(marginal.covariance_matrix, train_y - marginal.mean)
+        else:
+            nll = -marginal.log_prob(train_y)
+        return (nll - _log_prior(model, nll.shape)) / train_y.size(-1)
 
 
 class ElboObjective(Objective):

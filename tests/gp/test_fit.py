@@ -201,15 +201,46 @@ def test_a_non_finite_evaluation_stops_the_fit_at_the_last_finite_point(optimize
         assert np.all(np.diff(record.loss_history[0, : steps + 1]) <= 1e-12)
 
 
-def test_a_non_finite_batched_restart_stops_its_chunk_and_keeps_the_best() -> None:
+def test_a_non_finite_batched_restart_stops_on_its_own_and_keeps_the_best() -> None:
     x, y = control_affine_data(40, seed=25)
-    model = ControlAffineGP(x, y + 3.0, mean_module=CliffMean(0.0))
+    options = {"iterations": 40, "lr": 1.0, "optimizer": "lbfgs", "restarts": 2, "progress": False}
     model, record = fit_gp(
-        model, iterations=40, lr=1.0, optimizer="lbfgs", restarts=2, restart_chunk=2, progress=False
+        ControlAffineGP(x, y + 3.0, mean_module=CliffMean(0.0)), restart_chunk=2, **options
     )
-    assert record.batch_sizes == (2,) and record.steps[0] == record.steps[1] < 40
+    _, separate = fit_gp(
+        ControlAffineGP(x, y + 3.0, mean_module=CliffMean(0.0)), restart_chunk=1, **options
+    )
+    assert record.batch_sizes == (2,) and record.steps == separate.steps
     assert np.isfinite(record.final_loss).all()
+    np.testing.assert_allclose(record.final_loss, separate.final_loss, rtol=1e-9)
     assert model.mean_module.constant.item() <= 1.0
+
+
+@pytest.mark.parametrize("kind", ["forward", "inverse"])
+def test_lbfgs_restarts_batched_equal_their_separate_fits(kind) -> None:
+    """The pipeline's fits (4 restarts, L-BFGS to the tolerance): every restart of the batch
+    ends where its own unbatched fit ends, to the optimiser's tolerance."""
+    from flatgp_torch.gp.inverse_model import InverseGP
+
+    x, y = control_affine_data(60, seed=27)
+    build = (
+        (lambda: ControlAffineGP(x, y)) if kind == "forward" else (lambda: InverseGP(x, y).double())
+    )
+    options = {"iterations": 200, "lr": 1.0, "optimizer": "lbfgs", "restarts": 4, "seed": 2}
+    batched_model, batched = fit_gp(build(), restart_chunk=4, progress=False, **options)
+    separate_model, separate = fit_gp(build(), restart_chunk=1, progress=False, **options)
+    assert batched.batch_sizes == (4,) and separate.batch_sizes == (1, 1, 1, 1)
+    assert max(batched.steps) < 200  # every restart converged
+    np.testing.assert_allclose(batched.final_loss, separate.final_loss, rtol=1e-8, atol=1e-10)
+    assert batched.steps == separate.steps
+    best = batched.final_loss[batched.best]
+    assert separate.final_loss[separate.best] == pytest.approx(best, rel=1e-10)
+    separate_values = dict(separate_model.named_parameters())
+    for name, raw, constraint in batched_model.named_parameters_and_constraints():
+        other = separate_values[name]
+        if constraint is not None:
+            raw, other = constraint.transform(raw), constraint.transform(other)
+        torch.testing.assert_close(raw, other, rtol=1e-5, atol=1e-8, msg=name)
 
 
 def test_a_non_finite_initial_point_raises() -> None:
