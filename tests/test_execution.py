@@ -24,7 +24,7 @@ from flatgp_torch.control.clf import lqr_clf
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.estimation import FlatStateEKF
 from flatgp_torch.execution import ProcessPool, TaskFailed, WorkerLost, run_tasks
-from flatgp_torch.execution.chunks import chunk_tasks
+from flatgp_torch.execution.chunks import CHUNKS_PER_WORKER, chunk_tasks
 from flatgp_torch.execution.pinning import SINGLE_THREAD_ENV
 from flatgp_torch.execution.progress import Progress
 from flatgp_torch.references import TimeSine
@@ -269,8 +269,8 @@ def test_chunks_partition_the_tasks_in_order(
     assert [task for _, part in chunks for task in part] == tasks
     assert all(start == part[0] for start, part in chunks)
     if chunksize is None and size:
-        assert len(chunks) <= 4 * workers
-        assert max(len(part) for _, part in chunks) == -(-size // (4 * workers))
+        assert len(chunks) <= CHUNKS_PER_WORKER * workers
+        assert max(len(part) for _, part in chunks) == -(-size // (CHUNKS_PER_WORKER * workers))
 
 
 def test_progress_off_a_tty_writes_one_line_per_tenth_with_an_estimate() -> None:

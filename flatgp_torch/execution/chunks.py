@@ -2,8 +2,13 @@ r"""Tasks cut into contiguous chunks, and the worker-side loop that runs one chu
 
 A chunk is ``(start, tasks)``: the tasks with indices ``start, start + 1, ...``. One chunk is
 one round trip to a worker, so the per-task overhead (pickling ``fn``, queueing, the result
-transfer) is paid once per chunk. With :data:`CHUNKS_PER_WORKER` chunks per worker, a slow
-chunk still leaves the other workers busy with the remaining ones.
+transfer) is paid once per chunk. With :data:`CHUNKS_PER_WORKER` chunks per worker the
+workers take the next chunk as they finish, so at the end of a run at most one chunk per
+worker is still running: the last worker to finish idles the others for at most one chunk,
+about :math:`1/\text{CHUNKS\_PER\_WORKER}` of its share. The pipelines' tasks (rollout
+batches, training seeds) take seconds each, against a round trip of about a millisecond, so
+fine chunks cost nothing and keep both workers busy to the end (a run of fewer than
+``CHUNKS_PER_WORKER * workers`` tasks gets one task per chunk).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
-CHUNKS_PER_WORKER = 4
+CHUNKS_PER_WORKER = 16
 
 
 class TaskFailed(RuntimeError):

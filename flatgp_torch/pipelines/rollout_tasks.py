@@ -165,14 +165,24 @@ class ControllerBank:
 
 
 def batches(specs: Sequence[RolloutSpec]) -> Iterator[list[RolloutSpec]]:
-    """Chunks of at most :data:`BATCH_SIZE` specs sharing sweep point, training seed and
-    state feedback (one CLF, EKF or not), in the order of ``specs``."""
+    r"""Batches of at most :data:`BATCH_SIZE` specs sharing sweep point, training seed and
+    state feedback (one CLF, EKF or not), groups in the order of ``specs``.
+
+    A group of :math:`G` specs is dealt out round-robin over :math:`B = \lceil G /
+    \text{BATCH\_SIZE} \rceil` batches (spec :math:`j` of the group into batch
+    :math:`j \bmod B`), so that every batch holds the same mix of controllers: a grid lists
+    the specs controller by controller, and a controller whose decision goes through cvxpy costs
+    tens of times what the LQR costs, so contiguous batches would differ as much in cost and the
+    last one would keep one worker busy long after the others. A rollout's row does not depend
+    on its batch (:class:`ControllerBank`), only the order of the rows does.
+    """
     groups: dict[tuple[int, int | None, str], list[RolloutSpec]] = {}
     for spec in specs:
         groups.setdefault((spec.point, spec.training_seed, spec.state_feedback), []).append(spec)
     for group in groups.values():
-        for start in range(0, len(group), BATCH_SIZE):
-            yield group[start : start + BATCH_SIZE]
+        count = -(-len(group) // BATCH_SIZE)
+        for first in range(count):
+            yield group[first::count]
 
 
 def rollout_row(
