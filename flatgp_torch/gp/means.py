@@ -87,18 +87,37 @@ class AffineMean(Mean):
         self.spec: dict[str, Any] | None = spec
 
     @classmethod
-    def from_system(cls, system: _NominalSystem) -> AffineMean:
-        r"""The mean :math:`\hat\alpha + \hat\beta u` of a nominal :class:`~flatgp_torch.systems.FlatSystem`.
+    def from_system(cls, system: _NominalSystem, output: int | None = None) -> AffineMean:
+        r"""The mean :math:`\hat\alpha + \hat\beta u` of a nominal :class:`~flatgp_torch.systems.FlatSystem`;
+        for a system of :math:`p > 1` flat outputs, the mean :math:`\hat\alpha_i + \hat\beta_i u`
+        of flat output ``output`` :math:`= i` (required then; one GP per output).
 
-        ``spec`` is ``{"system": system.name, "params": dataclasses.asdict(system.params)}``,
-        enough for ``systems.make_system`` to rebuild the same model without torch.
+        ``spec`` is ``{"system": system.name, "params": dataclasses.asdict(system.params)}`` (with
+        ``"output": i`` for one output of several), enough for ``systems.make_system`` to rebuild
+        the same model without torch.
         """
         if not dataclasses.is_dataclass(getattr(system, "params", None)):
             raise TypeError(
                 f"system.params must be a dataclass instance, got {type(system.params).__name__}"
             )
-        spec = {"system": system.name, "params": dataclasses.asdict(system.params)}
-        return cls(system.alpha, system.beta, num_inputs=system.num_inputs, spec=spec)
+        spec: dict[str, Any] = {"system": system.name, "params": dataclasses.asdict(system.params)}
+        outputs = getattr(system, "num_outputs", 1)
+        if outputs == 1:
+            if output not in (None, 0):
+                raise ValueError(f"output: {system.name} has one flat output, got output={output}")
+            return cls(system.alpha, system.beta, num_inputs=system.num_inputs, spec=spec)
+        if output is None or not 0 <= output < outputs:
+            raise ValueError(
+                f"output: {system.name} has {outputs} flat outputs; pass output=i with "
+                f"0 <= i < {outputs} (one GP per output), got {output}"
+            )
+        spec["output"] = output
+        return cls(
+            lambda z: system.alpha(z)[..., output],
+            lambda z: system.beta(z)[..., output, :],
+            num_inputs=system.num_inputs,
+            spec=spec,
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         r""":math:`\hat\alpha(z) + \sum_j \hat\beta_j(z) u_j`, shape ``(..., N)``."""

@@ -69,26 +69,38 @@ def resolve_prior_mean(
 
 
 def _system_prior_mean(spec: Mapping[str, Any], num_inputs: int) -> PriorMean:
-    r""":math:`(\hat\alpha, \hat\beta)` of ``make_system(spec["system"], spec["params"])``."""
+    r""":math:`(\hat\alpha, \hat\beta)` of ``make_system(spec["system"], spec["params"])``; of its
+    flat output ``spec["output"]`` when the spec names one (a section of a multi-output file)."""
     from flatgp_torch.systems import make_system
 
-    return _SystemPriorMean(make_system(spec["system"], spec["params"]), num_inputs)
+    output = spec.get("output")
+    return _SystemPriorMean(
+        make_system(spec["system"], spec["params"]),
+        num_inputs,
+        None if output is None else int(output),
+    )
 
 
 class _SystemPriorMean:
-    r"""A system's :math:`(\hat\alpha(z), \hat\beta(z))` as a :data:`PriorMean`, with the system's
-    float path (:meth:`~flatgp_torch.systems.FlatSystem.alpha_beta_of_floats`) for one query."""
+    r"""A system's :math:`(\hat\alpha(z), \hat\beta(z))` (of flat output ``output``, or of its
+    only one) as a :data:`PriorMean`, with the system's float path
+    (:meth:`~flatgp_torch.systems.FlatSystem.alpha_beta_of_floats`) for one query."""
 
-    def __init__(self, system: Any, num_inputs: int) -> None:
+    def __init__(self, system: Any, num_inputs: int, output: int | None = None) -> None:
         self.system = system
         self.num_inputs = num_inputs
+        self.output = output
 
     def __call__(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
-        alpha_hat = np.asarray(self.system.alpha(z))
-        return alpha_hat, np.asarray(self.system.beta(z)).reshape(z.shape[0], self.num_inputs)
+        alpha_hat, beta_hat = np.asarray(self.system.alpha(z)), np.asarray(self.system.beta(z))
+        if self.output is not None:
+            alpha_hat, beta_hat = alpha_hat[..., self.output], beta_hat[..., self.output, :]
+        return alpha_hat, beta_hat.reshape(z.shape[0], self.num_inputs)
 
     def of_floats(self, z: list[float]) -> tuple[float, list[float]]:
         alpha_hat, beta_hat = self.system.alpha_beta_of_floats(z)
+        if self.output is not None:
+            return alpha_hat[self.output], list(beta_hat[self.output])
         return alpha_hat, [beta_hat]
 
 

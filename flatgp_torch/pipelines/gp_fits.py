@@ -5,13 +5,12 @@ optimiser, restarts and thread count, and the records the training summary keeps
 A plant of :math:`p > 1` flat outputs gets one exact GP per output, all outputs and restarts
 trained as ONE batched model (:func:`~flatgp_torch.gp.multi_output.fit_multi_output`, Adam),
 output :math:`i` with the prior mean :math:`\hat\alpha_i(z) + \hat\beta_i(z) u` of the nominal
-model (:func:`output_mean`); :func:`check_multi_output_gp` refuses the settings that fit does
+model (``AffineMean.from_system(nominal, output=i)``); :func:`check_multi_output_gp` refuses the settings that fit does
 not offer.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import sys
 from collections.abc import Callable
@@ -34,7 +33,6 @@ __all__ = [
     "fit_with_config",
     "hyperparameters",
     "multi_output_fit_summary",
-    "output_mean",
 ]
 
 
@@ -184,33 +182,21 @@ def check_multi_output_gp(config: GpConfig) -> None:
             )
 
 
-def output_mean(nominal: Any, output: int) -> Any:
-    r"""The prior mean :math:`\hat\alpha_i(z) + \hat\beta_i(z) u` of flat output ``output`` of
-    the nominal model (an :class:`~flatgp_torch.gp.means.AffineMean`); its ``spec`` names the
-    system, its parameters and the ``output``."""
-    from flatgp_torch.gp.means import AffineMean
-
-    spec = {"system": nominal.name, "params": dataclasses.asdict(nominal.params), "output": output}
-    return AffineMean(
-        lambda z: nominal.alpha(z)[..., output],
-        lambda z: nominal.beta(z)[..., output, :],
-        num_inputs=nominal.num_inputs,
-        spec=spec,
-    )
-
-
 def fit_multi_output_forward(components: Components, data: TrainingData) -> Any:
     """One GP per flat output of ``data`` (targets ``(N, p)``), outputs x restarts in one batch
     (:func:`~flatgp_torch.gp.multi_output.fit_multi_output`), with the config's settings."""
     import torch
 
+    from flatgp_torch.gp.means import AffineMean
     from flatgp_torch.gp.multi_output import fit_multi_output
 
     config = components.config.gp
     dtype = getattr(torch, config.dtype)
     nominal = components.nominal
     means = (
-        [output_mean(nominal, i) for i in range(data.num_outputs)] if config.nominal_mean else None
+        [AffineMean.from_system(nominal, output=i) for i in range(data.num_outputs)]
+        if config.nominal_mean
+        else None
     )
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)

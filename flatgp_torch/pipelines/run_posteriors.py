@@ -39,11 +39,9 @@ from flatgp_torch.control.controllers import CONTROLLERS
 from flatgp_torch.control.robust_inverse import InverseRobustLQR
 from flatgp_torch.gp.inverse_posterior import InversePosterior
 from flatgp_torch.gp.inverse_posterior_file import read_inverse_posterior_file
-from flatgp_torch.gp.multi_output_file import read_multi_output_file
 from flatgp_torch.gp.multi_output_posterior import MultiOutputPosterior
 from flatgp_torch.gp.multi_output_posterior import load_posterior as load_any_posterior
-from flatgp_torch.gp.posterior import AffinePosterior, PriorMean, load_posterior
-from flatgp_torch.gp.posterior_file import MeanSpec, read_payload
+from flatgp_torch.gp.posterior import AffinePosterior
 from flatgp_torch.pipelines.components import Components
 from flatgp_torch.pipelines.provenance import (
     EXPERIMENT_METADATA_KEY,
@@ -51,7 +49,6 @@ from flatgp_torch.pipelines.provenance import (
     experiment_metadata,
 )
 from flatgp_torch.rundir import POSTERIOR_FILE
-from flatgp_torch.systems import make_system
 
 __all__ = [
     "INVERSE_FILE",
@@ -124,42 +121,12 @@ def load_inverse_posterior(path: str | os.PathLike[str]) -> tuple[InversePosteri
 
 
 def load_run_posterior(path: str | os.PathLike[str]) -> AffinePosterior | MultiOutputPosterior:
-    r"""The numpy posterior of a training run's file: one flat output as
-    :func:`flatgp_torch.gp.posterior.load_posterior` loads it; several as a
-    :class:`~flatgp_torch.gp.multi_output_posterior.MultiOutputPosterior`, output :math:`i` with
-    the prior mean :math:`\hat\alpha_i + \hat\beta_i u` its section's spec names
-    (``{"system", "params", "output": i}``, :func:`~flatgp_torch.pipelines.gp_fits.output_mean`),
-    passed explicitly: the library's own rebuild of a spec reads the whole
-    :math:`\hat\alpha(z)` of the system, one output's only for :math:`p = 1`.
-    """
-    payload = read_payload(path)
-    if payload[0].get("num_outputs", 1) == 1:
-        return load_posterior(path)
-    sections, _ = read_multi_output_file(path, payload)
-    return load_any_posterior(path, prior_mean=[_output_prior_mean(s.mean) for s in sections])
-
-
-class _OutputPriorMean:
-    r"""Flat output ``output``'s :math:`(\hat\alpha_i(z), \hat\beta_i(z))` of a system, as a
-    :data:`~flatgp_torch.gp.posterior.PriorMean`."""
-
-    def __init__(self, system: Any, output: int) -> None:
-        self.system = system
-        self.output = output
-
-    def __call__(self, z: Any) -> tuple[Any, Any]:
-        alpha, beta = self.system.alpha(z), self.system.beta(z)
-        return alpha[..., self.output], beta[..., self.output, :]
-
-
-def _output_prior_mean(mean: MeanSpec) -> PriorMean | None:
-    """The prior mean of one section (``None``: not affine, nothing to rebuild)."""
-    if mean.kind != "affine":
-        return None
-    spec = mean.system
-    if spec is None or "output" not in spec:
-        raise ValueError("a multi-output section's affine prior mean must name its output")
-    return _OutputPriorMean(make_system(spec["system"], spec["params"]), int(spec["output"]))
+    r"""The numpy posterior of a training run's file: one flat output as an
+    :class:`~flatgp_torch.gp.posterior.AffinePosterior`, several as a
+    :class:`~flatgp_torch.gp.multi_output_posterior.MultiOutputPosterior` (output :math:`i` with
+    the prior mean :math:`\hat\alpha_i + \hat\beta_i u` its section names), by the public
+    :func:`flatgp_torch.load_posterior`."""
+    return load_any_posterior(path)
 
 
 @dataclass(frozen=True)

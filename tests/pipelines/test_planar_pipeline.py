@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from flatgp_torch import report
+from flatgp_torch import load_posterior, report
 from flatgp_torch.cli import evaluate_main, train_main
 from flatgp_torch.config import load_config
 from flatgp_torch.data import TrainingData
@@ -95,7 +95,7 @@ def test_per_output_prior_mean_posterior_equals_gpytorch(tmp_path: Path) -> None
     data = TrainingData(t=np.arange(40.0), z=z, u=u, v=v, z_true=z, v_true=v)
     fit = fit_multi_output_forward(components, data)
     export_posterior(list(fit.models), tmp_path / "p.safetensors")
-    posterior = load_run_posterior(tmp_path / "p.safetensors")
+    posterior = load_posterior(tmp_path / "p.safetensors")  # the public loader, no helper
     z_test = z[:10] + 0.05
     u_test = u[:10] - 0.05
     mean, var = posterior.predict(z_test, u_test)
