@@ -138,7 +138,9 @@ class SocpFilter(OneStepFilter):
             with warnings.catch_warnings():
                 # cvxpy warns on every inaccurate solve; the returned status reports it instead
                 warnings.filterwarnings("ignore", _CVXPY_INACCURATE_WARNING, UserWarning)
-                self.problem.solve(solver=self._cp.CLARABEL, **settings)
+                # warm_start=False: cvxpy would start Clarabel from the previous solution, and
+                # after a degenerate instance (u ~ 1e82) the next regular one then fails once
+                self.problem.solve(solver=self._cp.CLARABEL, warm_start=False, **settings)
         except self._cp.SolverError:
             return FALLBACK_SOLVER_ERROR
         if self.problem.status not in (self._cp.OPTIMAL, self._cp.OPTIMAL_INACCURATE):
@@ -174,7 +176,7 @@ class BoundedQuadratic:
         """The minimiser (``None`` on failure) and the status: the cvxpy one, or ``solver_error``."""
         self._a.value, self._b.value = a, b
         try:
-            self._problem.solve(solver=self._solver)
+            self._problem.solve(solver=self._solver, warm_start=False)
         except self._solver_error:
             return None, "solver_error"
         status = str(self._problem.status)

@@ -98,7 +98,8 @@ class CvxpyFilterProblem:
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", _CVXPY_INACCURATE_WARNING, UserWarning)
-                self.problem.solve(solver=self._cp.CLARABEL, **settings)
+                # no warm start from a previous (possibly degenerate) solution: see clarabel.py
+                self.problem.solve(solver=self._cp.CLARABEL, warm_start=False, **settings)
         except self._cp.SolverError:
             return None, FALLBACK_SOLVER_ERROR
         status = self.problem.status

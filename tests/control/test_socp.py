@@ -760,3 +760,18 @@ def test_determinant_is_exact_to_a_few_ulps(entries, tilt):
     for xp, cast in ((SCALAR_MATH, float), (np, np.float64)):
         det = determinant_2x2(cast(s00), cast(s01), cast(s11), xp)
         assert abs(Fraction(float(det)) - exact) <= Fraction(bound)
+
+
+def test_a_degenerate_solve_does_not_spoil_the_next_regular_ones():
+    """cvxpy warm-starts Clarabel from the previous solution by default; after a flat objective
+    whose minimiser is ~1e82 a regular instance then needed a retry. Each solve starts cold."""
+    p = make_instances(np.random.default_rng(4), "inactive", 100, bounded=False)
+    regular = [scalar_args(p, i) for i in range(100)]
+    for args in regular:
+        del args["u_min"], args["u_max"]
+    degenerate = {"v_des": 1.0, "v_nom": 0.0, "w": 1.0, "h": 0.0}
+    sigma = 1e-200 * np.eye(2)
+    solver = SocpFilter()
+    assert {solver.solve(**args).status for args in regular} == {"optimal"}
+    solver.solve(np.array([0.0, 1e-160]), sigma, **degenerate)
+    assert {solver.solve(**args).status for args in regular} == {"optimal"}
