@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from flatgp_torch.gp.means import AffineMean
-from flatgp_torch.gp.prior_mean import resolve_prior_mean, single_query_prior_mean
 from flatgp_torch.gp.posterior_file import MeanSpec
+from flatgp_torch.gp.prior_mean import resolve_prior_mean, single_query_prior_mean
 from flatgp_torch.systems import make_system
 
 
