@@ -24,6 +24,7 @@ from tests.helpers.cli_runs import (
     TINY_EVALUATION,
     TINY_TRAINING,
     assert_one_line_error,
+    interruptible,
     snapshot,
 )
 
@@ -195,15 +196,15 @@ def test_sigint_leaves_no_half_written_files(tmp_path: Path) -> None:
         sys.executable, str(REPO / "train.py"), str(QUICK), "--out", str(out),
         "--set", "gp.iterations=100000", "--set", "gp.restarts=1",
     ]  # fmt: skip
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not (out / "dataset.npz").exists():  # the fit has started
-        assert process.poll() is None, process.communicate()
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
-    time.sleep(1.0)
-    process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=60)
+    with interruptible(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as process:
+        deadline = time.monotonic() + 120
+        while not (out / "dataset.npz").exists():  # the fit has started
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        time.sleep(1.0)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr
     assert read_manifest(out)["status"] == "interrupted"

@@ -32,6 +32,7 @@ from flatgp_torch.sensors import FlatStateSensor
 from flatgp_torch.simulation import Rollout, simulate
 from flatgp_torch.systems import make_system
 from tests.helpers.budget import examples
+from tests.helpers.cli_runs import interruptible
 
 ROOT = Path(__file__).resolve().parents[1]
 ROLLOUT_FIELDS = tuple(Rollout.__dataclass_fields__)
@@ -216,16 +217,15 @@ def test_interrupt_cancels_the_run_and_leaves_no_worker_behind(
     pids = tmp_path / "pids"
     pids.mkdir()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    parent = subprocess.Popen(
-        [sys.executable, str(script), str(pids)], env=env, stderr=subprocess.PIPE, text=True
-    )
-    deadline = time.monotonic() + 60
-    while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    workers = [int(path.name) for path in pids.iterdir()]
-    assert len(workers) == 2 and all(_alive(pid) for pid in workers)
-    parent.send_signal(signum)
-    _, stderr = parent.communicate(timeout=30)
+    command = [sys.executable, str(script), str(pids)]
+    with interruptible(command, env=env, stderr=subprocess.PIPE) as parent:
+        deadline = time.monotonic() + 60
+        while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        workers = [int(path.name) for path in pids.iterdir()]
+        assert len(workers) == 2 and all(_alive(pid) for pid in workers)
+        parent.send_signal(signum)
+        _, stderr = parent.communicate(timeout=30)
     assert parent.returncode == exit_code, stderr
     if signum == signal.SIGINT:
         assert "KeyboardInterrupt" in stderr

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import signal
+import subprocess
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -25,6 +30,28 @@ TINY_EVALUATION = [
     "--set", "evaluation.duration=0.5",
     "--set", "evaluation.state_feedback=[ekf]",
 ]  # fmt: skip
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@contextlib.contextmanager
+def interruptible(command: Sequence[str], **options: Any) -> Iterator[subprocess.Popen[str]]:
+    """``subprocess.Popen(command)`` whose SIGINT works and which never outlives the test.
+
+    A shell's background job inherits SIGINT ignored, and a Python started with SIGINT ignored
+    never raises KeyboardInterrupt: the child gets the default disposition back before it
+    starts. On leaving the block the child is killed if it still runs (a failed assertion
+    would otherwise leave e.g. a 100,000-step fit behind).
+    """
+    process = subprocess.Popen(command, text=True, preexec_fn=_default_sigint, **options)
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
 
 
 def snapshot(root: Path) -> dict[str, str]:
