@@ -48,7 +48,7 @@ from flatgp_torch.gp.posterior import AffinePosterior, load_posterior
 from flatgp_torch.gp.posterior_file import read_posterior_file
 from flatgp_torch.gp.sparse_arrays import sparse_posterior_arrays
 from flatgp_torch.gp.sparse_model import SparseControlAffineGP
-from flatgp_torch.pipelines.collect import collect_training_data
+from flatgp_torch.pipelines.collect import collect_training_data, split_indices, subset
 from flatgp_torch.pipelines.components import build_components
 from flatgp_torch.pipelines.gp_fits import fit_forward
 from flatgp_torch.pipelines.posterior_check import (
@@ -56,7 +56,6 @@ from flatgp_torch.pipelines.posterior_check import (
     _beta_half,
     evaluation_reference_rollout,
 )
-from flatgp_torch.pipelines.train import _subset, split_indices
 
 STATE_DIM = 3
 ROOT = Path(__file__).resolve().parents[1]
@@ -200,7 +199,7 @@ def _train_child(size: int, queue: Any) -> None:
     train_index = train_index[
         np.unique(np.linspace(0, len(train_index) - 1, size).round().astype(int))
     ]
-    data = _subset(full, train_index)
+    data = subset(full, train_index)
     del full
     before_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     model, record = fit_forward(components, data)
@@ -274,7 +273,7 @@ def accuracy(inducing: int) -> None:
     train_index, held_out_index = split_indices(
         full.num_points, config.training.num_points, config.training.num_held_out
     )
-    data, held_out = _subset(full, train_index), _subset(full, held_out_index)
+    data, held_out = subset(full, train_index), subset(full, held_out_index)
     rollout = evaluation_reference_rollout(components)
     beta_half = _beta_half(config)
     checks = {}

@@ -236,11 +236,6 @@ def split_indices(
     return evenly_spaced_indices(before, num_train), np.arange(before, available)
 
 
-def _subset(data: TrainingData, index: np.ndarray) -> TrainingData:
-    arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
-    return dataclasses.replace(data, **arrays)
-
-
 def subset(data: TrainingData, index: np.ndarray) -> TrainingData:
     """The samples ``index`` of ``data`` (rmse and provenance kept)."""
     arrays = {name: getattr(data, name)[index] for name in ("t", "z", "u", "v", "z_true", "v_true")}
