@@ -270,14 +270,7 @@ class Controller(abc.ABC):
         """Input and diagnostics at time ``t`` for the estimated flat state ``z_hat`` (n,)."""
         if self.vector:
             return self._compute_vector(t, z_hat, reference)
-        z = np.asarray(z_hat, dtype=np.float64)
-        if z.shape != self._state_shape:
-            raise ValueError(f"z_hat must have shape {self._state_shape}, got {z.shape}")
-        z_ref, v_ref = reference.flat(t, self.clf.n)
-        if np.shape(z_ref) != self._state_shape:
-            raise ValueError(
-                f"reference z_ref must have shape {self._state_shape}, got {np.shape(z_ref)}"
-            )
+        z, z_ref, v_ref = self._states(t, z_hat, reference, self.clf.n)
         start = perf_counter()
         e = z - z_ref
         terms = None
@@ -306,18 +299,25 @@ class Controller(abc.ABC):
             diagnostics.update(decision.extras)
         return u, diagnostics
 
-    def _compute_vector(
-        self, t: float, z_hat: ArrayLike, reference: Reference
-    ) -> tuple[float | FloatArray, Diagnostics]:
-        """:meth:`compute` for ``m > 1`` inputs or ``p > 1`` outputs: the same steps on arrays."""
+    def _states(
+        self, t: float, z_hat: ArrayLike, reference: Reference, orders: Any
+    ) -> tuple[FloatArray, Any, Any]:
+        """``z_hat`` as an array and the reference's ``(z_ref, v_ref)`` of ``orders``, shapes checked."""
         z = np.asarray(z_hat, dtype=np.float64)
         if z.shape != self._state_shape:
             raise ValueError(f"z_hat must have shape {self._state_shape}, got {z.shape}")
-        z_ref, v_ref = reference.flat(t, self.clf.reference_orders)
+        z_ref, v_ref = reference.flat(t, orders)
         if np.shape(z_ref) != self._state_shape:
             raise ValueError(
                 f"reference z_ref must have shape {self._state_shape}, got {np.shape(z_ref)}"
             )
+        return z, z_ref, v_ref
+
+    def _compute_vector(
+        self, t: float, z_hat: ArrayLike, reference: Reference
+    ) -> tuple[float | FloatArray, Diagnostics]:
+        """:meth:`compute` for ``m > 1`` inputs or ``p > 1`` outputs: the same steps on arrays."""
+        z, z_ref, v_ref = self._states(t, z_hat, reference, self.clf.reference_orders)
         start = perf_counter()
         e = z - z_ref
         terms = self.clf.terms(e, v_ref) if np.isfinite(e).all() else None
