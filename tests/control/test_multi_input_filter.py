@@ -276,3 +276,17 @@ def test_a_raising_solver_is_retried_then_falls_back(method: str, monkeypatch) -
     assert solution.status == "fallback:solver_error"
     assert len(calls) == 2  # the given settings, then the retry without equilibration
     assert np.all(solution.u >= instance.u_min) and np.all(solution.u <= instance.u_max)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: cvxpy + Clarabel stop at their iteration limit (user_limit, also with "
+    "max_iter=1000 or without equilibration) on this generic instance, found by "
+    "scripts/stress.sh; the direct path solves it. The reference then falls back as documented.",
+)
+def test_the_cvxpy_reference_solves_generic_instance_27406() -> None:
+    instance = random_instance(np.random.default_rng(27406), "generic")
+    direct = solve(instance, "direct")
+    assert direct.status == "optimal"
+    reference = solve(instance, "clarabel")
+    assert not reference.fallback, reference.status
