@@ -286,6 +286,26 @@ def test_progress_off_a_tty_writes_one_line_per_tenth_with_an_estimate() -> None
     assert lines[-1].endswith("about 0.0 s left")
 
 
+def test_progress_writes_a_heartbeat_line_while_no_task_completes() -> None:
+    stream = io.StringIO()
+    with Progress(3, "rollouts", stream=stream, interval=0.05):
+        time.sleep(0.5)  # a long first task: nothing completes
+    lines = stream.getvalue().splitlines()
+    assert len(lines) >= 3
+    assert all(line.startswith("rollouts: 0/3 (0%), ") for line in lines)
+    assert all(line.endswith(" elapsed, no estimate yet") for line in lines)
+    time.sleep(0.2)  # the thread stopped with the block: no line after it
+    assert stream.getvalue().splitlines() == lines
+
+
+def test_progress_heartbeat_is_off_when_disabled_and_on_a_tty() -> None:
+    for stream, enabled in ((io.StringIO(), False), (_Terminal(), True)):
+        with Progress(3, "rollouts", stream=stream, enabled=enabled, interval=0.02) as progress:
+            time.sleep(0.15)
+            assert progress._heartbeat is None
+        assert "elapsed" not in stream.getvalue()
+
+
 def test_progress_estimate_scales_the_elapsed_time() -> None:
     progress = Progress(10, "fits", enabled=False)
     progress.done = 4
