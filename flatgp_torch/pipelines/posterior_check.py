@@ -79,19 +79,17 @@ class PosteriorCheck:
         beta_half: float,
     ) -> tuple[PosteriorCheck, ...]:
         """One check per flat output of a multi-output posterior: ``u`` (T, m), ``v_true`` (T, p)."""
-        mean, var = posterior.predict(z, u)
-        nominal_v = np.asarray(nominal.flat_input(z, u), dtype=np.float64)
-        truth = np.asarray(v_true, dtype=np.float64)
+        whole = cls.of(posterior, nominal, t, z, u, v_true, beta_half)
         return tuple(
             cls(
-                t=np.asarray(t, dtype=np.float64),
-                v_true=truth[:, i],
-                mean=mean[:, i],
-                sigma=np.sqrt(np.maximum(var[:, i], 0.0)),
-                nominal=nominal_v[:, i],
+                t=whole.t,
+                v_true=whole.v_true[:, i],
+                mean=whole.mean[:, i],
+                sigma=whole.sigma[:, i],
+                nominal=whole.nominal[:, i],
                 beta_half=beta_half,
             )
-            for i in range(truth.shape[1])
+            for i in range(whole.v_true.shape[1])
         )
 
     def summary(self) -> dict[str, Any]:

@@ -205,6 +205,30 @@ def batches(specs: Sequence[RolloutSpec]) -> Iterator[list[RolloutSpec]]:
             yield group[first::count]
 
 
+def _grid_fields(
+    label: str,
+    spec: RolloutSpec,
+    rollout: Rollout,
+    has_slack: bool,
+    u_min: float | None,
+    u_max: float | None,
+) -> dict[str, Any]:
+    """The row fields every rollout has: its grid cell and the controller's decision statistics."""
+    return {
+        "controller": label,
+        "constrained": spec.bounds is not None,
+        "u_min": u_min,
+        "u_max": u_max,
+        "omega": spec.omega,
+        "amplitude": spec.amplitude,
+        "seed": spec.seed,
+        "state_feedback": spec.state_feedback,
+        **decision_fields(rollout, has_slack),
+        "training_seed": spec.training_seed,
+        "sweep": dict(spec.sweep) if spec.sweep else None,
+    }
+
+
 def rollout_row(
     label: str, spec: RolloutSpec, rollout: Rollout, has_slack: bool = False
 ) -> dict[str, Any]:
@@ -219,18 +243,8 @@ def rollout_row(
     delta_u = np.diff(rollout.u)
     u_min, u_max = spec.bounds if spec.bounds is not None else (None, None)
     return {
-        "controller": label,
-        "constrained": spec.bounds is not None,
-        "u_min": u_min,
-        "u_max": u_max,
-        "omega": spec.omega,
-        "amplitude": spec.amplitude,
-        "seed": spec.seed,
-        "state_feedback": spec.state_feedback,
+        **_grid_fields(label, spec, rollout, has_slack, u_min, u_max),
         **error_fields(np.abs(error)),
-        **decision_fields(rollout, has_slack),
-        "training_seed": spec.training_seed,
-        "sweep": dict(spec.sweep) if spec.sweep else None,
         "total_variation_u": float(np.sum(np.abs(delta_u))),
         "rms_delta_u": float(np.sqrt(np.mean(delta_u**2))) if delta_u.size else 0.0,
     }
@@ -247,17 +261,7 @@ def multi_output_row(
     (:func:`~flatgp_torch.pipelines.row_metrics.multi_output_fields`)."""
     constraints = [(entry.a, entry.b) for entry in components.config.state_constraints]
     return {
-        "controller": label,
-        "constrained": spec.bounds is not None,
-        "u_min": None,
-        "u_max": None,
-        "omega": spec.omega,
-        "amplitude": spec.amplitude,
-        "seed": spec.seed,
-        "state_feedback": spec.state_feedback,
-        **decision_fields(rollout, has_slack),
-        "training_seed": spec.training_seed,
-        "sweep": dict(spec.sweep) if spec.sweep else None,
+        **_grid_fields(label, spec, rollout, has_slack, None, None),
         "reference": spec.kind,
         "input_bounds": None if spec.bounds is None else [to_data(b) for b in spec.bounds],
         **multi_output_fields(rollout, components.plant.output_indices, spec.bounds, constraints),
