@@ -36,10 +36,6 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' independent reference
 
-from flatgp_torch.control.chance_constraints import (
-    ChanceConstraint,
-    FlatStateChanceConstraints,
-)
 from flatgp_torch.control.multi_input_filter import (
     MULTI_INPUT_METHODS,
     MultiInputFilter,
@@ -49,21 +45,12 @@ from flatgp_torch.control.socp import ExactFilter, solve_filter
 from tests.helpers.multi_input_reference import (
     FAMILIES,
     Instance,
+    chance_of,
     kkt_residual,
     objective,
     random_instance,
     reference_minimum,
 )
-
-
-def chance_of(instance: Instance) -> FlatStateChanceConstraints | None:
-    if not instance.chance:
-        return None
-    constraints = tuple(
-        ChanceConstraint(a=tuple(a), b=b, epsilon=eps, slack_weight=weight)
-        for a, b, eps, weight in instance.chance
-    )
-    return FlatStateChanceConstraints(instance.a_d, instance.b_d, constraints)
 
 
 def with_chance(instance: Instance, rng: np.random.Generator) -> Instance:

@@ -23,18 +23,16 @@ from flatgp_torch.control.multi_input_filter import (
     solve_multi_input_filter,
 )
 from flatgp_torch.control.socp import solve_filter, solve_filter_batch
-from tests.control.test_multi_input_filter import chance_of
 from tests.helpers.budget import examples
 from tests.helpers.multi_input_reference import (
     FAMILIES,
+    RELATIVE_GAP,
     Instance,
+    chance_of,
     objective,
     random_instance,
     reference_minimum,
 )
-
-RELATIVE_GAP = 1e-5
-"""As tests/control/test_multi_input_filter.py: Clarabel's default tolerances (DESIGN §3)."""
 
 
 def scalar_instance(scale: float, c1: float, bounded: bool) -> Instance:

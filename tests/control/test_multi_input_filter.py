@@ -32,24 +32,13 @@ from flatgp_torch.control.socp import solve_filter
 from tests.helpers.budget import examples
 from tests.helpers.multi_input_reference import (
     FAMILIES,
+    RELATIVE_GAP,
     Instance,
+    chance_of,
     objective,
     random_instance,
     reference_minimum,
 )
-
-RELATIVE_GAP = 1e-5
-"""Objective gap allowed to the scipy reference: Clarabel's default tolerances (DESIGN §3)."""
-
-
-def chance_of(instance: Instance) -> FlatStateChanceConstraints | None:
-    if not instance.chance:
-        return None
-    constraints = tuple(
-        ChanceConstraint(a=tuple(a), b=b, epsilon=eps, slack_weight=weight)
-        for a, b, eps, weight in instance.chance
-    )
-    return FlatStateChanceConstraints(instance.a_d, instance.b_d, constraints)
 
 
 def solve(instance: Instance, method: str):

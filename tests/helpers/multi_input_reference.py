@@ -17,6 +17,8 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import norm
 
+from flatgp_torch.control.chance_constraints import ChanceConstraint, FlatStateChanceConstraints
+
 FAMILIES = (
     "generic",
     "active",
@@ -164,3 +166,18 @@ def kkt_residual(
     projected = np.where(at_high, np.maximum(projected, 0.0), projected)
     projected = np.where(at_low & at_high, 0.0, projected)
     return float(np.linalg.norm(projected))
+
+
+RELATIVE_GAP = 1e-5
+"""Objective gap allowed to the scipy reference: Clarabel's default tolerances (DESIGN §3)."""
+
+
+def chance_of(instance: Instance) -> FlatStateChanceConstraints | None:
+    """The instance's chance constraints as the library's object (``None`` without any)."""
+    if not instance.chance:
+        return None
+    constraints = tuple(
+        ChanceConstraint(a=tuple(a), b=b, epsilon=eps, slack_weight=weight)
+        for a, b, eps, weight in instance.chance
+    )
+    return FlatStateChanceConstraints(instance.a_d, instance.b_d, constraints)
