@@ -256,13 +256,17 @@ class ControllerConfig:
 
     ``label`` names it in the results (default: ``name``), so one controller can appear twice
     with different parameters, e.g. the SOCP solved exactly and by cvxpy/Clarabel. ``seeds``,
-    when set, restricts it to those evaluation seeds (a timing-only entry).
+    when set, restricts it to those evaluation (noise) seeds, ``max_training_seeds`` to the
+    first that many posteriors of the training run (in ``training.seeds`` order; e.g. a
+    timing-only entry whose decisions equal another entry's); the report names every controller
+    that ran on fewer (training seed, noise seed) pairs than the others.
     """
 
     name: str
     label: str = ""
     params: Mapping[str, float | str | bool] = field(default_factory=dict)
     seeds: tuple[int, ...] | None = None
+    max_training_seeds: int | None = field(default=None, metadata=at_least(1))
 
     def __post_init__(self) -> None:
         if not self.label:

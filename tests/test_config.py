@@ -56,8 +56,9 @@ def test_defaults_equal_the_paper_config() -> None:
     Three entries say the same thing differently, so each is checked for its meaning:
     ``output.name`` is the file's stem, ``{}`` parameters are the system's own defaults (the
     plant's, not ours, is the truth), and ``sensor.indices: null`` is the whole flat state.
-    Two set the size of the run, not the experiment: the paper config repeats it over five
-    training seeds on every core; the defaults train ``training.seed`` alone on one process.
+    Three set the size of the run, not the experiment: the paper config repeats it over five
+    training seeds on every core, with the cvxpy timing entries on the first training seed only;
+    the defaults train ``training.seed`` alone on one process.
     """
     paper = cfg.to_dict(cfg.load_config(CONFIG_DIR / "quadrotor_1d.yaml"))
     defaults = cfg.to_dict(cfg.ExperimentConfig())
@@ -73,6 +74,11 @@ def test_defaults_equal_the_paper_config() -> None:
     assert defaults["sensor"].pop("indices") is None
     assert build_components(cfg.ExperimentConfig()).sensor().indices == (0, 1, 2)
     assert paper["training"].pop("seeds") == [0, 1, 2, 3, 4]
+    timed = [entry for entry in paper["controllers"] if entry["max_training_seeds"] is not None]
+    assert [entry["label"] for entry in timed] == ["constrained_qp_clarabel", "socp_clarabel"]
+    for entry in timed:  # the timing entries run on the first of the five training seeds
+        assert entry.pop("max_training_seeds") == 1
+        entry["max_training_seeds"] = None
     assert defaults["training"].pop("seeds") is None
     assert paper["execution"].pop("workers") == "auto"
     assert defaults["execution"].pop("workers") == 1
@@ -173,6 +179,10 @@ def test_paper_config_states_the_paper_values() -> None:
         (
             {"controllers": [{"name": "socp", "seeds": [7]}]},
             "controllers.0.seeds: [7] not among evaluation.seeds [0, 1, 2]",
+        ),
+        (
+            {"controllers": [{"name": "socp", "max_training_seeds": 0}]},
+            "controllers.0.max_training_seeds: must be >= 1, got 0",
         ),
         ({"controllers": []}, "controllers: must be a non-empty list, got []"),
     ],

@@ -289,8 +289,10 @@ def rollout_specs(
     for point_index, point in enumerate(points):
         evaluation = apply_point(config, point).evaluation
         swept = tuple(point.items())
-        for training_seed in training_seeds:
+        for rank, training_seed in enumerate(training_seeds):
             for index, entry in enumerate(config.controllers):
+                if entry.max_training_seeds is not None and rank >= entry.max_training_seeds:
+                    continue
                 seeds = [s for s in evaluation.seeds if entry.seeds is None or s in entry.seeds]
                 for bounds in evaluation.input_bounds:
                     for scenario in evaluation.scenarios:

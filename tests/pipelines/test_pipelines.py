@@ -217,6 +217,20 @@ def test_rollout_specs_cover_the_grid_once() -> None:
     assert {c[3] for c in cells if c[0] == "socp_clarabel"} == {0, 1, 2}  # timed like the paper
 
 
+def test_a_controller_limited_to_training_seeds_runs_on_the_first_ones() -> None:
+    paper = load_config(REPO / "configs" / "quadrotor_1d.yaml")
+    labels = [entry.label for entry in paper.controllers]
+    order = (3, 1, 4, 0, 2)  # a run's posteriors in its own training.seeds order
+    by_label: dict[str, set] = {}
+    for spec in rollout_specs(paper, training_seeds=order):
+        by_label.setdefault(labels[spec.controller_index], set()).add(spec.training_seed)
+    timed = {"socp_clarabel", "constrained_qp_clarabel"}
+    assert all(by_label[label] == {3} for label in timed)
+    assert all(seeds == set(order) for label, seeds in by_label.items() if label not in timed)
+    # a posterior without a training seed (an explicit --posterior) runs every controller
+    assert {s.controller_index for s in rollout_specs(paper)} == set(range(len(labels)))
+
+
 def test_controller_bank_batch_equals_separate_rollouts() -> None:
     """simulate_batch with one controller per rollout == one simulate() call per rollout.
 
