@@ -30,7 +30,7 @@ training:
   seeds: [0, 1, 2, 3, 4]                   # one posterior per seed (sensor noise, GP initialisation)
   targets: [ekf, exact]                    # posteriors: EKF estimates (main), simulator truth (paper)
 gp:
-  alpha_kernel: {kind: rbf, ard: true}     # k_alpha of kernel (10): ScaleKernel(RBF(ARD))
+  alpha_kernel: {kind: rbf, ard: true, min_lengthscale: 0.5}  # k_alpha of kernel (10): ScaleKernel(RBF(ARD)); l >= 0.5 (experiments.md)
   beta_kernel: {kind: rbf, ard: true}      # k_beta of kernel (10)
   nominal_mean: true                       # prior mean alpha_hat + beta_hat u: the GP learns the residual
   iterations: 100                          # optimiser steps of the marginal-likelihood fit

@@ -31,7 +31,7 @@ training:
   held_out_fraction: 0.2                   # last share of the run held out to measure the GP
   seeds: [0, 1, 2, 3, 4]                   # one posterior per seed (sensor noise, GP initialisation)
 gp:
-  alpha_kernel: {kind: rbf, ard: true}     # k_alpha of kernel (10): ScaleKernel(RBF(ARD))
+  alpha_kernel: {kind: rbf, ard: true, min_lengthscale: 0.5}  # k_alpha of kernel (10): ScaleKernel(RBF(ARD)); l >= 0.5 (experiments.md)
   beta_kernel: {kind: rbf, ard: true}      # k_beta of kernel (10)
   nominal_mean: true                       # prior mean alpha_hat + beta_hat u: the GP learns the residual
   iterations: 100                          # optimiser steps of the marginal-likelihood fit

@@ -56,7 +56,8 @@ def test_defaults_equal_the_paper_config() -> None:
     Three entries say the same thing differently, so each is checked for its meaning:
     ``output.name`` is the file's stem, ``{}`` parameters are the system's own defaults (the
     plant's, not ours, is the truth), and ``sensor.indices: null`` is the whole flat state.
-    Three set the size of the run, not the experiment: the paper config repeats it over five
+    One is a modelling choice of the paper config (the bound on the alpha lengthscales, see
+    docs/experiments.md). Three set the size of the run, not the experiment: the paper config repeats it over five
     training seeds on every core, with the cvxpy timing entries on the first training seed only;
     the defaults train ``training.seed`` alone on one process.
     """
@@ -74,6 +75,9 @@ def test_defaults_equal_the_paper_config() -> None:
     assert defaults["sensor"].pop("indices") is None
     assert build_components(cfg.ExperimentConfig()).sensor().indices == (0, 1, 2)
     assert paper["training"].pop("seeds") == [0, 1, 2, 3, 4]
+    # the paper config bounds the alpha lengthscales (docs/experiments.md, issue 9 seed 0)
+    assert paper["gp"]["alpha_kernel"].pop("min_lengthscale") == 0.5
+    assert defaults["gp"]["alpha_kernel"].pop("min_lengthscale") is None
     timed = [entry for entry in paper["controllers"] if entry["max_training_seeds"] is not None]
     assert [entry["label"] for entry in timed] == ["constrained_qp_clarabel", "socp_clarabel"]
     for entry in timed:  # the timing entries run on the first of the five training seeds
