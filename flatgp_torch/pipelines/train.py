@@ -247,24 +247,15 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
                     for key, (_, z, _, v) in samples.items()
                 }
         main = by_targets[targets[0]]
-        summary = {
-            "seed": training.seed,
-            "num_train": data.num_points,
-            "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
-            "estimation_rmse": full.rmse,
-            "beta_half": main["beta_half"],
-            "beta_half_source": "conformal" if config.gp.calibrate_beta else "config",
-            "targets": targets[0],
-            "held_out": main["held_out"],
-            "evaluation_reference": {
-                "reference": evaluation_reference_spec(config),
-                **main["evaluation_reference"],
-            },
-            "fit": main["fit"],
-            "hyperparameters": main["hyperparameters"],
-            "posteriors": manifest,
-            "by_targets": {name: by_targets[name] for name in targets[1:]},
-        }
+        summary = _seed_summary(
+            config,
+            full,
+            data,
+            by_targets,
+            manifest,
+            estimation_rmse=full.rmse,
+            beta_half_source="conformal" if config.gp.calibrate_beta else "config",
+        )
         if inverse_needed:
             summary["inverse_gp"] = main["inverse_gp"]
         summary["warnings"] = [
@@ -342,23 +333,16 @@ def _train_multi_output(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
         main = by_targets[targets[0]]
         estimated = "ekf" in targets
         summary = {
-            "seed": training.seed,
-            "num_train": data.num_points,
+            **_seed_summary(
+                config,
+                full,
+                data,
+                by_targets,
+                manifest,
+                estimation_rmse=full.rmse if estimated else None,
+                beta_half_source="config",
+            ),
             "flat_outputs": names,
-            "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
-            "estimation_rmse": full.rmse if estimated else None,
-            "beta_half": beta_half,
-            "beta_half_source": "config",
-            "targets": targets[0],
-            "held_out": main["held_out"],
-            "evaluation_reference": {
-                "reference": evaluation_reference_spec(config),
-                **main["evaluation_reference"],
-            },
-            "fit": main["fit"],
-            "hyperparameters": main["hyperparameters"],
-            "posteriors": manifest,
-            "by_targets": {name: by_targets[name] for name in targets[1:]},
             "warnings": [
                 *reference_feasibility_warnings(
                     "training.reference",
@@ -383,6 +367,41 @@ def _train_multi_output(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
     run.write_json(SUMMARY_FILE, summary)
     _print_summary(run, summary)
     return summary
+
+
+def _seed_summary(
+    config: ExperimentConfig,
+    full: TrainingData,
+    data: TrainingData,
+    by_targets: dict[str, dict[str, Any]],
+    manifest: dict[str, Any],
+    *,
+    estimation_rmse: dict[str, float] | None,
+    beta_half_source: str,
+) -> dict[str, Any]:
+    """The part of a seed's ``summary.json`` every plant shares: the data, the main posterior's
+    (first of ``training.targets``) checks, fit and hyperparameters at the top, the others' in
+    ``by_targets``."""
+    targets = config.training.targets
+    main = by_targets[targets[0]]
+    return {
+        "seed": config.training.seed,
+        "num_train": data.num_points,
+        "target_rmse": float(np.sqrt(np.mean(full.target_error() ** 2))),
+        "estimation_rmse": estimation_rmse,
+        "beta_half": main["beta_half"],
+        "beta_half_source": beta_half_source,
+        "targets": targets[0],
+        "held_out": main["held_out"],
+        "evaluation_reference": {
+            "reference": evaluation_reference_spec(config),
+            **main["evaluation_reference"],
+        },
+        "fit": main["fit"],
+        "hyperparameters": main["hyperparameters"],
+        "posteriors": manifest,
+        "by_targets": {name: by_targets[name] for name in targets[1:]},
+    }
 
 
 _CHECK_TITLES = {
