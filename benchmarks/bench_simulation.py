@@ -8,7 +8,9 @@ RK4 at 1 kHz, position measured with noise std 1e-3. Timed:
 * a batch of ``--batch-size`` independent rollouts (seeds 0..B-1), once with ``simulate_batch``
   (plant integrated for the whole batch in one array) and once as a Python loop of
   ``simulate`` (medians over ``--batch-repeats``),
-* one EKF ``predict`` + ``update`` step (median over the 1000 steps of a rollout),
+* one EKF ``predict`` + ``update`` step (median over the 1000 steps of a rollout): of the
+  filterpy-based ``FlatStateEKF`` (the offline ``run``) and of the ``BatchFlatStateEKF`` the
+  simulator steps, for one rollout and for ``--batch-size`` rollouts (then per rollout),
 * one RK4 step of one rollout's plant, three ways: on Python floats (what ``simulate`` does),
   on its state components as 1-element arrays (what ``simulate_batch`` does per component),
   and on the whole ``(1, state_dim)`` array through ``plant.dynamics`` (the simulator before
@@ -35,6 +37,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from flatgp_torch._array import SCALAR_MATH
+from flatgp_torch.batch_estimation import BatchFlatStateEKF
 from flatgp_torch.control.clf import lqr_clf
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.estimation import FlatStateEKF
@@ -112,6 +115,20 @@ def _flat_map_costs(system: FlatSystem, repeats: int, calls: int = 2000) -> dict
     }
 
 
+def _batch_ekf_step(make: Callable[[], FlatStateEKF], measurements: np.ndarray, size: int) -> float:
+    """Median seconds of one ``predict`` + ``update`` of ``size`` batched filters (all rows
+    given one rollout's measurements)."""
+    batch = BatchFlatStateEKF([make() for _ in range(size)])
+    steps = []
+    for y in measurements:
+        rows = np.broadcast_to(y, (size, y.shape[0]))
+        start = time.perf_counter()
+        batch.predict()
+        batch.update(rows)
+        steps.append(time.perf_counter() - start)
+    return statistics.median(steps)
+
+
 def _print_table(title: str, costs: dict[str, dict[str, float]]) -> None:
     labels = list(next(iter(costs.values())))
     print(f"| {title} | " + " | ".join(costs) + " |")
@@ -167,6 +184,9 @@ def main() -> None:
             filt.update(y)
             steps.append(time.perf_counter() - start)
         ekf_step = statistics.median(steps)
+        batch_ekf_steps = {
+            size: _batch_ekf_step(ekf, rollout.measurements, size) for size in (1, args.batch_size)
+        }
         names = ("quadrotor_1d", "pendulum", "flexible_joint")
         rk4_costs = {name: _rk4_step_costs(make_system(name), args.repeats) for name in names}
         map_costs = {name: _flat_map_costs(make_system(name), args.repeats) for name in names}
@@ -188,7 +208,12 @@ def main() -> None:
     ):
         per = value / args.batch_size
         print(f"| {label} | {value:.2f} s | {per:.3f} s | {1e6 * per / control_steps:.0f} us |")
-    print(f"| EKF predict + update | | | {1e6 * ekf_step:.1f} us |")
+    print(f"| EKF predict + update (filterpy `FlatStateEKF`) | | | {1e6 * ekf_step:.1f} us |")
+    for size, seconds in batch_ekf_steps.items():
+        print(
+            f"| `BatchFlatStateEKF` predict + update, {size} rollout{'s' * (size > 1)} "
+            f"| | | {1e6 * seconds / size:.1f} us |"
+        )
     print(
         f"\nloop / batch = {loop / batch:.2f}; tracking RMSE of y in the timed rollout: {rmse_y:.4f}"
     )

@@ -85,6 +85,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FilterResult",
+    "FilterState",
     "FlatEstimate",
     "FlatStateEKF",
     "chain_permutation",
@@ -135,6 +136,21 @@ class FilterResult(FlatEstimate):
     P_pred: FloatArray
     F: FloatArray
     updated: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """What a :class:`FlatStateEKF` carries from one step to the next (:attr:`FlatStateEKF.state`).
+
+    ``s`` (n + p,) and ``P`` (n + p, n + p) are the current moments, ``last_v_input`` the nominal
+    input of the last :meth:`~FlatStateEKF.predict` (``None`` before the first), and
+    ``skipped_updates`` the count since the last reset.
+    """
+
+    s: FloatArray
+    P: FloatArray
+    last_v_input: float | FloatArray | None
+    skipped_updates: int
 
 
 class FlatStateEKF:
@@ -265,12 +281,45 @@ class FlatStateEKF:
             raise ValueError(f"P0 must be a finite ({self.dim}, {self.dim}) array")
         if not np.allclose(cov, cov.T) or np.linalg.eigvalsh(cov)[0] < 0.0:
             raise ValueError("P0 must be symmetric positive semi-definite")
-        self._kf.x = mean.reshape(self.dim, 1).copy()
-        self._kf.P = 0.5 * (cov + cov.T)
-        self._kf.x_prior, self._kf.P_prior = self._kf.x.copy(), self._kf.P.copy()
-        self._kf.x_post, self._kf.P_post = self._kf.x.copy(), self._kf.P.copy()
+        self._set_moments(mean, 0.5 * (cov + cov.T))
         self._last_v_input = None
         self.skipped_updates = 0
+
+    @property
+    def state(self) -> FilterState:
+        """A snapshot of the filter (copies), for :meth:`restore`."""
+        last = self._last_v_input
+        return FilterState(
+            s=self.s,
+            P=self.P,
+            last_v_input=last.copy() if isinstance(last, np.ndarray) else last,
+            skipped_updates=self.skipped_updates,
+        )
+
+    def restore(self, state: FilterState) -> None:
+        """Continue from ``state`` (e.g. one stepped by
+        :class:`~flatgp_torch.batch_estimation.BatchFlatStateEKF`), as if this filter had made
+        those steps itself."""
+        mean = np.array(state.s, dtype=np.float64)
+        cov = np.array(state.P, dtype=np.float64)
+        if mean.shape != (self.dim,) or cov.shape != (self.dim, self.dim):
+            raise ValueError(
+                f"state must hold s ({self.dim},) and P ({self.dim}, {self.dim}), "
+                f"got {mean.shape} and {cov.shape}"
+            )
+        self._set_moments(mean, cov)
+        last = state.last_v_input
+        self._last_v_input = (
+            np.array(last, dtype=np.float64) if isinstance(last, np.ndarray) else last
+        )
+        self.skipped_updates = int(state.skipped_updates)
+
+    def _set_moments(self, mean: FloatArray, cov: FloatArray) -> None:
+        """Set the mean and covariance, as prior and posterior alike (a fresh start)."""
+        self._kf.x = mean.reshape(self.dim, 1).copy()
+        self._kf.P = cov.copy()
+        self._kf.x_prior, self._kf.P_prior = self._kf.x.copy(), self._kf.P.copy()
+        self._kf.x_post, self._kf.P_post = self._kf.x.copy(), self._kf.P.copy()
 
     def predict(self, v_input: float | ArrayLike | None = None) -> None:
         r"""Propagate over ``dt``: :math:`s \leftarrow F(s + E \Delta\nu)`, :math:`P \leftarrow FPF^\top + Q`.

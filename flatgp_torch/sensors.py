@@ -64,6 +64,22 @@ class Sensor(abc.ABC):
     def jacobian(self, s: ArrayLike) -> FloatArray:
         r""":math:`\partial h / \partial s`, ``(..., k, n + p)``."""
 
+    def _parameters(self) -> tuple[Any, ...] | None:
+        """What defines the model besides its type, for ``==``; ``None``: only itself."""
+        return None
+
+    def __eq__(self, other: object) -> bool:
+        if self is other:
+            return True
+        if not isinstance(other, Sensor) or type(other) is not type(self):
+            return NotImplemented
+        key = self._parameters()
+        return key is not None and key == other._parameters()
+
+    def __hash__(self) -> int:
+        key = self._parameters()
+        return id(self) if key is None else hash((type(self), key))
+
     def measure(self, s_true: ArrayLike, rng: np.random.Generator) -> FloatArray:
         """``h(s_true)`` plus Gaussian noise; NaN for a dropped sample.
 
@@ -71,8 +87,26 @@ class Sensor(abc.ABC):
         one uniform per sample), so the random stream does not depend on ``dropout``.
         """
         clean = self.h(s_true)
-        noisy = clean + self.noise_std * rng.standard_normal(clean.shape)
-        dropped = rng.random(clean.shape[:-1]) < self.dropout
+        return self._corrupt(clean, rng.standard_normal(clean.shape), rng.random(clean.shape[:-1]))
+
+    def measure_each(self, s_true: ArrayLike, rngs: Sequence[np.random.Generator]) -> FloatArray:
+        """Row ``i`` of ``s_true`` (B, n + p) measured with ``rngs[i]``, (B, k): ``h`` evaluated
+        once for the batch, then each row's draws in :meth:`measure`'s order, so row ``i`` is
+        ``measure(s_true[i], rngs[i])`` for an ``h`` that treats rows alone (the shipped ones)."""
+        clean = self.h(s_true)
+        if clean.shape != (len(rngs), self.dim):
+            raise ValueError(f"s_true must have one row per generator, got {np.shape(s_true)}")
+        normals = np.empty(clean.shape)
+        uniforms = np.empty(len(rngs))
+        for i, rng in enumerate(rngs):
+            rng.standard_normal(out=normals[i])
+            uniforms[i] = rng.random()
+        return self._corrupt(clean, normals, uniforms)
+
+    def _corrupt(self, clean: FloatArray, normals: FloatArray, uniforms: ArrayLike) -> FloatArray:
+        """Noise ``noise_std * normals`` added to ``clean``; NaN where ``uniforms < dropout``."""
+        noisy = clean + self.noise_std * normals
+        dropped = np.asarray(uniforms) < self.dropout
         return np.where(dropped[..., None], np.nan, noisy)
 
 
@@ -123,14 +157,19 @@ class FlatStateSensor(Sensor):
         self.noise_std = _noise_vector(noise_std, self.dim)
         self.dropout = _probability(dropout)
         self._size = size
-        self._selection = np.eye(size)[list(self.indices)]
+        self._columns = np.array(self.indices)
+        self._selection = np.eye(size)[self._columns]
+
+    def _parameters(self) -> tuple[Any, ...]:
+        return (self.indices, self.n, self.num_outputs, tuple(self.noise_std), self.dropout)
 
     def h(self, s: ArrayLike) -> FloatArray:
-        return _flat_states(s, self._size)[..., list(self.indices)]
+        return _flat_states(s, self._size)[..., self._columns]
 
     def jacobian(self, s: ArrayLike) -> FloatArray:
-        states = _flat_states(s, self._size)
-        return np.broadcast_to(self._selection, (*states.shape[:-1], self.dim, self._size)).copy()
+        result = np.empty((*_flat_states(s, self._size).shape[:-1], self.dim, self._size))
+        result[...] = self._selection
+        return result
 
 
 class PendulumTipSensor(Sensor):
@@ -154,6 +193,9 @@ class PendulumTipSensor(Sensor):
             raise ValueError(f"length must be finite and > 0, got {length!r}")
         self.noise_std = _noise_vector(noise_std, self.dim)
         self.dropout = _probability(dropout)
+
+    def _parameters(self) -> tuple[Any, ...]:
+        return (self.length, tuple(self.noise_std), self.dropout)
 
     def h(self, s: ArrayLike) -> FloatArray:
         angle = _flat_states(s)[..., 0]

@@ -18,6 +18,14 @@ between (zero-order hold), after saturation to the input bounds. At each control
 Row :math:`k` of a :class:`Rollout` holds the quantities at :math:`t_k`; the flat input
 :math:`v_k = \psi(z(t_k), u_k)` is the one right after the new input is applied.
 
+A :class:`~flatgp_torch.estimation.FlatStateEKF` is not stepped through its own ``update`` and
+``predict`` (filterpy) but as a row of a :class:`~flatgp_torch.batch_estimation.BatchFlatStateEKF`
+with every filter of the batch of one flat order and sensor model -- a batch of one in
+:func:`simulate` -- whose numbers do not depend on the other rows (the same equations; it agrees
+with filterpy to rounding); after the run the filter holds its final state. The sensor's
+noise-free :math:`h` is evaluated for the whole batch, the noise drawn from each rollout's own
+generator (:meth:`~flatgp_torch.sensors.Sensor.measure_each`).
+
 The estimator is reset before the first step to :math:`s_0 = [z(0), \hat\psi(z(0), u_{-1} =
 0)]`: the true initial flat state (a known initial condition) and the flat input that
 ``process_model`` predicts there; without ``process_model`` the estimator has no model, and
@@ -55,6 +63,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from flatgp_torch.batch_estimation import BatchFlatStateEKF
+from flatgp_torch.estimation import FlatStateEKF
 from flatgp_torch.references import Reference
 from flatgp_torch.sensors import Sensor
 from flatgp_torch.systems import FlatSystem
@@ -154,22 +164,54 @@ def _is_numeric(value: Any) -> bool:
     return isinstance(value, (int, float, np.number))
 
 
-def _stack_diagnostics(rows: list[dict[str, Any]]) -> dict[str, NDArray[Any]]:
-    """Stack per-step dicts into arrays; a missing entry is NaN (numeric keys) or None.
+def _stack_values(values: list[Any]) -> NDArray[Any]:
+    """One key's values over the steps as an array; a missing (None) value is NaN for a
+    numeric key, None otherwise. Per-channel values (arrays of one shape, e.g. ``(m,)``)
+    stack to ``(T, m)``."""
+    types = set(map(type, values))
+    if all(issubclass(kind, (int, float, np.number, type(None))) for kind in types):
+        # numbers or None only (the common case, one pass): what the general rule gives
+        return np.asarray([np.nan if value is None else value for value in values])
+    present = [value for value in values if value is not None]
+    numeric = all(_is_numeric(value) for value in present)
+    numeric = numeric and len({np.shape(value) for value in present}) <= 1
+    if numeric and len(present) < len(values):
+        missing = np.full(np.shape(present[0]), np.nan) if present else np.nan
+        values = [missing if value is None else value for value in values]
+    return np.asarray(values) if numeric else np.asarray(values, dtype=object)
 
-    Per-channel values (arrays of one shape, e.g. ``(m,)``) stack to ``(T, m)``.
-    """
+
+def _stack_diagnostics(rows: list[dict[str, Any]]) -> dict[str, NDArray[Any]]:
+    """Stack per-step dicts into arrays, key by key (:func:`_stack_values`)."""
     keys = list(dict.fromkeys(key for row in rows for key in row))
-    stacked: dict[str, NDArray[Any]] = {}
-    for key in keys:
-        values = [row.get(key) for row in rows]
-        present = [value for value in values if value is not None]
-        numeric = all(_is_numeric(value) for value in present)
-        numeric = numeric and len({np.shape(value) for value in present}) <= 1
-        if numeric and len(present) < len(values):
-            missing = np.full(np.shape(present[0]), np.nan) if present else np.nan
-            values = [missing if value is None else value for value in values]
-        stacked[key] = np.asarray(values) if numeric else np.asarray(values, dtype=object)
+    return {key: _stack_values([row.get(key) for row in rows]) for key in keys}
+
+
+def _stack_batch_diagnostics(
+    steps: list[dict[str, Any]], batch: int
+) -> list[dict[str, NDArray[Any]]]:
+    """Per rollout, :func:`_stack_diagnostics` of its rows ``{key: steps[k][key][i]}``.
+
+    A key given at every step as arrays of one shape is stacked once for the whole batch; when
+    its entries are what :func:`_stack_values` counts as numbers (integer or float scalars, or
+    numeric per-channel arrays -- a ``numpy.bool_`` scalar is not), rollout ``i``'s slice is
+    already its result (no value can be missing).
+    """
+    stacked: list[dict[str, NDArray[Any]]] = [{} for _ in range(batch)]
+    for key in dict.fromkeys(key for step in steps for key in step):
+        columns = [step.get(key) for step in steps]
+        first = columns[0]
+        if isinstance(first, np.ndarray) and all(
+            isinstance(column, np.ndarray) and column.shape == first.shape for column in columns
+        ):
+            table = np.stack(columns, axis=1)  # (B, T, ...)
+            kind = table.dtype.kind
+            numeric = kind in "iuf" or (kind == "b" and table.ndim > 2)
+            for i, rollout in enumerate(stacked):
+                rollout[key] = table[i].copy() if numeric else _stack_values(list(table[i]))
+        else:
+            for i, rollout in enumerate(stacked):
+                rollout[key] = _stack_values([None if c is None else c[i] for c in columns])
     return stacked
 
 
@@ -194,6 +236,57 @@ def _clf_condition(
 def _flat_inputs(v: FloatArray) -> FloatArray:
     """Flat inputs ``(B,)`` or ``(B, p)`` as the trailing block of ``s = [z, v]``: ``(B, 1)`` or ``(B, p)``."""
     return v[:, None] if v.ndim == 1 else v
+
+
+class _Estimation:
+    """The rollouts' estimators, stepped together.
+
+    The :class:`~flatgp_torch.estimation.FlatStateEKF` filters of one flat order and sensor
+    model form one :class:`~flatgp_torch.batch_estimation.BatchFlatStateEKF` (a row's numbers
+    do not depend on the batch, so a batched rollout equals a lone one bit for bit); any other
+    :class:`Estimator`, and a filter whose sensor is not a :class:`~flatgp_torch.sensors.Sensor`
+    (whose ``h`` may not take a batch), is called alone.
+    """
+
+    def __init__(self, estimators: Sequence[Estimator]) -> None:
+        groups: dict[tuple[Any, ...], list[tuple[int, FlatStateEKF]]] = {}
+        self.others: list[tuple[int, Estimator]] = []
+        for i, estimator in enumerate(estimators):
+            if type(estimator) is FlatStateEKF and isinstance(estimator.sensor, Sensor):
+                key = (estimator.flat_orders, estimator.sensor)
+                groups.setdefault(key, []).append((i, estimator))
+            else:
+                self.others.append((i, estimator))
+        self.batches = [
+            (np.array([i for i, _ in group]), BatchFlatStateEKF([f for _, f in group]))
+            for group in groups.values()
+        ]
+
+    def update(
+        self, y: FloatArray, updated: NDArray[np.bool_], z_hat: FloatArray, v_hat: FloatArray
+    ) -> None:
+        """Update with ``y`` (B, k); write the outcome and estimates into the other arrays."""
+        for rows, batch in self.batches:
+            updated[rows] = batch.update(y[rows])
+            z_hat[rows], v_hat[rows] = batch.z, batch.v
+        for i, estimator in self.others:
+            updated[i] = estimator.update(y[i])
+            z_hat[i], v_hat[i] = estimator.z, estimator.v
+
+    def predict(self, v_inputs: FloatArray | None) -> None:
+        """Predict with the nominal flat inputs ``v_inputs`` (B,) or (B, p), or ``None``."""
+        for rows, batch in self.batches:
+            batch.predict(None if v_inputs is None else v_inputs[rows])
+        for i, estimator in self.others:
+            if v_inputs is None:
+                estimator.predict(None)
+            else:
+                estimator.predict(float(v_inputs[i]) if v_inputs.ndim == 1 else v_inputs[i])
+
+    def write_back(self) -> None:
+        """Leave every batched filter in its final state."""
+        for _, batch in self.batches:
+            batch.write_back()
 
 
 def _run(
@@ -262,29 +355,32 @@ def _run(
     v_hat = np.full((batch, steps, *v_ref.shape[2:]), np.nan)
     measurements = np.empty((batch, steps, k_dim))
     updated = np.zeros((batch, steps), dtype=bool)
-    diagnostics: list[list[dict[str, Any]]] = [[] for _ in range(batch)]
+    rows: list[list[dict[str, Any]]] = [[] for _ in range(batch)]  # compute's diagnostics
+    batch_rows: list[dict[str, Any]] = []  # compute_batch's, one dict of (B, ...) per step
     rngs = [np.random.default_rng(seed) for seed in seeds]
 
     controller.reset()
     u_previous = np.zeros((batch, *input_shape))
+    estimation = None
     if estimators is not None:
         z0 = np.asarray(plant.state_to_flat(x), dtype=np.float64)
         model = plant if process_model is None else process_model
         s0 = np.concatenate([z0, _flat_inputs(model.flat_input(z0, u_previous))], axis=-1)
         for estimator, s in zip(estimators, s0, strict=True):
             estimator.reset(s)
+        estimation = _Estimation(estimators)
 
     for k in range(steps):
         z = np.asarray(plant.state_to_flat(x), dtype=np.float64)
         xs[:, k], z_true[:, k] = x, z
         if sensor is not None:
             s = np.concatenate([z, _flat_inputs(plant.flat_input(z, u_previous))], axis=-1)
-            measurements[:, k] = [sensor.measure(s[i], rngs[i]) for i in range(batch)]
-        if estimators is not None:
-            for i, estimator in enumerate(estimators):
-                updated[i, k] = estimator.update(measurements[i, k])
-                z_hat[i, k] = estimator.z
-                v_hat[i, k] = estimator.v
+            if isinstance(sensor, Sensor):
+                measurements[:, k] = sensor.measure_each(s, rngs)
+            else:  # a stand-in with only measure(s (n + p,), rng)
+                measurements[:, k] = [sensor.measure(s[i], rngs[i]) for i in range(batch)]
+        if estimation is not None:
+            estimation.update(measurements[:, k], updated[:, k], z_hat[:, k], v_hat[:, k])
         else:
             z_hat[:, k] = z
 
@@ -293,15 +389,19 @@ def _run(
                 t[k], z_hat[:, k].copy(), references
             )
             u_cmd[:, k] = command
-            for i in range(batch):
-                diagnostics[i].append({key: value[i] for key, value in batch_diagnostics.items()})
+            batch_rows.append(
+                {
+                    key: value.copy() if isinstance(value, np.ndarray) else value
+                    for key, value in batch_diagnostics.items()
+                }
+            )
         else:
             for i in range(batch):
                 command, step_diagnostics = controller.compute(
                     t[k], z_hat[i, k].copy(), references[i]
                 )
                 u_cmd[i, k] = command
-                diagnostics[i].append(dict(step_diagnostics))
+                rows[i].append(dict(step_diagnostics))
         if not np.all(np.isfinite(u_cmd[:, k])):
             raise ValueError(
                 f"controller returned a non-finite input {u_cmd[:, k].tolist()} at t = {t[k]:g}"
@@ -312,17 +412,19 @@ def _run(
         x = integrate_hold(plant, x, u, sim_dt, substeps)
         if not np.all(np.isfinite(x)):
             raise FloatingPointError(f"plant state became non-finite after t = {t[k]:g}")
-        if estimators is not None:
+        if estimation is not None:
             v_inputs = None if process_model is None else process_model.flat_input(z_hat[:, k], u)
-            for i, estimator in enumerate(estimators):
-                if v_inputs is None:
-                    estimator.predict(None)
-                else:
-                    estimator.predict(float(v_inputs[i]) if v_inputs.ndim == 1 else v_inputs[i])
+            estimation.predict(v_inputs)
         u_previous = u
+    if estimation is not None:
+        estimation.write_back()
 
     v_true = np.asarray(plant.flat_input(z_true, u_app), dtype=np.float64)
     clf_condition = _clf_condition(controller, z_true, v_true, z_ref, v_ref)
+    if batched_controller:
+        diagnostics = _stack_batch_diagnostics(batch_rows, batch)
+    else:
+        diagnostics = [_stack_diagnostics(rollout_rows) for rollout_rows in rows]
     return [
         Rollout(
             t=t.copy(),
@@ -339,7 +441,7 @@ def _run(
             v_hat=v_hat[i],
             updated=updated[i],
             clf_condition=clf_condition[i],
-            diagnostics=_stack_diagnostics(diagnostics[i]),
+            diagnostics=diagnostics[i],
         )
         for i in range(batch)
     ]
@@ -430,7 +532,8 @@ def simulate_batch(
     ``seeds + i``). Rollout ``i`` is ``simulate(plant, controller, references[i],
     x0=x0[i], estimator=estimators[i], seed=seeds[i], ...)``.
 
-    The plant is integrated for the whole batch at once. The controller is batched when it
+    The plant is integrated for the whole batch at once, and so are the sensor and the
+    ``FlatStateEKF`` estimators (module docstring). The controller is batched when it
     has ``compute_batch(t, z_hat (B, n), references) -> (u (B,) or (B, m), {key: (B, ...) array})``, which
     must treat rows independently; otherwise ``compute`` is called once per rollout, which is
     equivalent to separate runs only for controllers whose ``compute`` depends on its

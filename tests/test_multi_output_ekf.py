@@ -15,7 +15,7 @@ from flatgp_torch.control import lqr_clf, make_controller
 from flatgp_torch.estimation import FlatStateEKF, rts_smooth
 from flatgp_torch.references import Circle
 from flatgp_torch.sensors import FlatStateSensor, make_sensor
-from flatgp_torch.simulation import simulate
+from flatgp_torch.simulation import simulate, simulate_batch
 from flatgp_torch.systems.planar_quadrotor import PlanarQuadrotor
 
 
@@ -164,3 +164,28 @@ def test_closed_loop_with_the_vector_ekf_on_the_planar_quadrotor():
     result = offline.run(rollout.measurements, process_model=nominal, inputs=rollout.u)
     np.testing.assert_allclose(result.z, rollout.z_hat, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(result.v, rollout.v_hat, rtol=1e-12, atol=1e-12)
+
+
+def test_batched_vector_ekf_rollouts_equal_lone_ones_bit_for_bit():
+    plant = PlanarQuadrotor()
+    nominal = PlanarQuadrotor(PlanarQuadrotor.NOMINAL_PARAMS)
+    clf = lqr_clf(plant.flat_orders, [20.0, 15.0, 5.0] * 2, 0.1)
+    sensor = make_sensor({"kind": "flat_state", "noise_std": 1e-3, "dropout": 0.2}, plant)
+    controller = make_controller("nominal_lqr", clf=clf, nominal=nominal, posterior=None)
+    references = [Circle(1.0, 1.0), Circle(0.5, 2.0)]
+    run = {"duration": 1.0, "control_dt": 0.01, "sim_dt": 0.002, "sensor": sensor,
+           "process_model": nominal}  # fmt: skip
+
+    def ekf(q):
+        return FlatStateEKF(plant.flat_orders, 0.01, sensor, process_noise=[q, 2 * q])
+
+    filters = [ekf(100.0), ekf(10.0)]
+    batch = simulate_batch(plant, controller, references, estimators=filters, seeds=[3, 4], **run)
+    for i, rollout in enumerate(batch):
+        alone = ekf([100.0, 10.0][i])
+        single = simulate(plant, controller, references[i], estimator=alone, seed=3 + i, **run)
+        for field in ("x", "u", "measurements", "z_hat", "v_hat", "updated"):
+            np.testing.assert_array_equal(getattr(rollout, field), getattr(single, field))
+        np.testing.assert_array_equal(filters[i].P, alone.P)
+        np.testing.assert_array_equal(filters[i].state.last_v_input, alone.state.last_v_input)
+    assert not batch[0].updated.all()

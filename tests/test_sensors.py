@@ -105,3 +105,47 @@ def test_invalid_arguments() -> None:
         PendulumTipSensor(0.0, 0.1)
     with pytest.raises(ValueError, match=r"s must have shape \(\.\.\., 4\)"):
         FlatStateSensor([0], 0.1, n=3).h(np.zeros(3))
+
+
+@pytest.mark.parametrize(
+    "sensor",
+    [
+        FlatStateSensor([0, 2, 3], [0.1, 0.2, 0.3], n=3, dropout=0.3),
+        PendulumTipSensor(0.5, 0.01, 0.3),
+    ],
+    ids=["flat_state", "pendulum_tip"],
+)
+def test_measure_each_is_measure_row_by_row_with_each_rows_generator(sensor: Sensor) -> None:
+    states = np.random.default_rng(0).normal(size=(7, 4)) * 3.0
+    seeds = [11, 3, 5, 7, 2, 13, 17]
+    generators = [np.random.default_rng(seed) for seed in seeds]
+    batch = np.array([sensor.measure_each(states, generators) for _ in range(20)])
+    generators = [np.random.default_rng(seed) for seed in seeds]
+    rows = np.array(
+        [
+            [sensor.measure(s, rng) for s, rng in zip(states, generators, strict=True)]
+            for _ in range(20)
+        ]
+    )
+    np.testing.assert_array_equal(batch, rows)
+    assert np.isnan(batch).any() and np.isfinite(batch).any()
+    with pytest.raises(ValueError, match="one row per generator"):
+        sensor.measure_each(states, generators[:3])
+
+
+def test_sensors_with_equal_parameters_are_equal() -> None:
+    a, b = FlatStateSensor([0, 2], [0.1, 0.2], n=3), FlatStateSensor([0, 2], [0.1, 0.2], n=3)
+    assert a == b and hash(a) == hash(b) and len({a, b}) == 1
+    assert a != FlatStateSensor([0, 2], [0.1, 0.3], n=3)
+    assert a != FlatStateSensor([0, 2], [0.1, 0.2], n=3, dropout=0.1)
+    assert a != FlatStateSensor([0, 2], [0.1, 0.2], n=2)
+    assert PendulumTipSensor(0.5, 0.01) == PendulumTipSensor(0.5, [0.01, 0.01])
+    assert PendulumTipSensor(0.5, 0.01) != PendulumTipSensor(0.6, 0.01)
+    assert a != PendulumTipSensor(0.5, 0.01)
+
+    class Custom(FlatStateSensor):
+        def _parameters(self) -> None:
+            return None
+
+    c = Custom([0], 0.1, n=3)
+    assert c == c and c != Custom([0], 0.1, n=3)

@@ -14,9 +14,10 @@ from scipy.linalg import solve_continuous_are
 from flatgp_torch.config import load_config
 from flatgp_torch.control.clf import ClfDesign, lqr_clf
 from flatgp_torch.control.controllers import NominalLQR
+from flatgp_torch.estimation import FlatStateEKF
 from flatgp_torch.references import Reference, Sinusoid, TimeSine
-from flatgp_torch.sensors import FlatStateSensor
-from flatgp_torch.simulation import Rollout, rk4_step, simulate, simulate_batch
+from flatgp_torch.sensors import FlatStateSensor, make_sensor
+from flatgp_torch.simulation import Rollout, _stack_values, rk4_step, simulate, simulate_batch
 from flatgp_torch.systems import FlatSystem, make_system
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -454,3 +455,246 @@ def test_invalid_arguments() -> None:
         )
     with pytest.raises(ValueError, match="needs a per-rollout argument"):
         simulate_batch(plant, controller, reference, duration=1.0, control_dt=0.01, sim_dt=0.01)
+
+
+ROLLOUT_ARRAYS = ("t", "x", "z_true", "v_true", "z_ref", "v_ref", "u", "u_commanded", "saturated")
+ROLLOUT_ARRAYS += ("measurements", "z_hat", "v_hat", "updated", "clf_condition")
+
+
+def assert_same_rollout(a: Rollout, b: Rollout) -> None:
+    """Every array of two rollouts, diagnostics included, bit for bit (NaN equal to NaN); the
+    controller's wall time ``solve_time_s`` only in its shape."""
+    for field in ROLLOUT_ARRAYS:
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+    assert list(a.diagnostics) == list(b.diagnostics)
+    for key, value in a.diagnostics.items():
+        if key == "solve_time_s":
+            assert value.shape == b.diagnostics[key].shape
+            continue
+        assert value.dtype == b.diagnostics[key].dtype, key
+        np.testing.assert_array_equal(value, b.diagnostics[key], err_msg=key)
+
+
+def assert_same_filter(a: FlatStateEKF, b: FlatStateEKF) -> None:
+    np.testing.assert_array_equal(a.s, b.s)
+    np.testing.assert_array_equal(a.P, b.P)
+    assert a.skipped_updates == b.skipped_updates
+    assert a.state.last_v_input == b.state.last_v_input
+
+
+EKF_LOOPS = {
+    "quadrotor, full flat state": (
+        "quadrotor_1d",
+        {"kind": "flat_state", "indices": [0, 1, 2, 3], "noise_std": [1e-3, 1e-2, 0.1, 1.0]},
+        [TimeSine(1.0, 1.0), Sinusoid(0.5, 2.0), Sinusoid(1.0, 0.5, offset=0.2)],
+    ),
+    "pendulum, tip position": (
+        "pendulum",
+        {"kind": "pendulum_tip", "noise_std": [1e-3, 2e-3]},
+        [Sinusoid(0.3, 1.0), Sinusoid(0.2, 2.0), Sinusoid(0.4, 0.5, offset=0.1)],
+    ),
+}
+
+
+def _ekf_loop(case: str, nominal_input: bool):
+    name, sensor_spec, references = EKF_LOOPS[case]
+    plant = make_system(name)
+    nominal = make_system(name, variant="nominal")
+    n = plant.flat_order
+    clf = lqr_clf(n, np.diag([20.0, 15.0, 5.0][:n]), 0.1)
+    sensor = make_sensor({**sensor_spec, "dropout": 0.2}, plant)
+    x0 = np.array([plant.flat_to_state(r.flat(0.0, n)[0] + 0.05 * (i + 1)) for i, r in
+                   enumerate(references)])  # fmt: skip
+
+    def ekf(q: float) -> FlatStateEKF:  # a fresh sensor per filter, as the pipeline builds them
+        return FlatStateEKF(n, 0.01, make_sensor({**sensor_spec, "dropout": 0.2}, plant),
+                            process_noise=q)  # fmt: skip
+
+    run = {
+        "duration": 2.0, "control_dt": 0.01, "sim_dt": 0.002, "sensor": sensor,
+        "process_model": nominal if nominal_input else None,
+    }  # fmt: skip
+    return plant, NominalLQR(nominal, clf), references, x0, ekf, run
+
+
+@pytest.mark.parametrize("nominal_input", [False, True], ids=["no-input", "nominal-input"])
+@pytest.mark.parametrize("case", list(EKF_LOOPS))
+def test_batched_ekf_rollouts_equal_lone_rollouts_bit_for_bit(case, nominal_input):
+    """The EKF of a batched rollout is stepped with the other rows' filters, that of a lone
+    rollout alone: every number of the rollout and of the filter's final state is the same,
+    in any batch composition (reordered, mixed with a non-EKF estimator)."""
+    plant, controller, references, x0, ekf, run = _ekf_loop(case, nominal_input)
+    seeds, densities = [5, 6, 7], [10.0, 100.0, 30.0]
+    filters = [ekf(q) for q in densities]
+    batch = simulate_batch(
+        plant, controller, references, x0=x0, estimators=filters, seeds=seeds, **run
+    )
+    for i, rollout in enumerate(batch):
+        alone = ekf(densities[i])
+        single = simulate(plant, controller, references[i], x0=x0[i], estimator=alone,
+                          seed=seeds[i], **run)  # fmt: skip
+        assert_same_rollout(rollout, single)
+        assert_same_filter(filters[i], alone)
+        assert 0 < filters[i].skipped_updates < rollout.t.size  # dropouts were skipped
+    order = [2, 0, 1]
+    mixed = [ekf(densities[i]) for i in order]
+    if case.startswith("quadrotor"):  # the full flat state is what CopyingEstimator needs
+        mixed.insert(1, CopyingEstimator(3))
+    rows = order[:1] * (len(mixed) - 2) + order[1:]  # the stand-in copies rollout 2's arguments
+    again = simulate_batch(
+        plant, controller, [references[i] for i in rows], x0=x0[rows], estimators=mixed,
+        seeds=[seeds[i] for i in rows], **run,
+    )  # fmt: skip
+    for position, i in enumerate(rows):
+        if isinstance(mixed[position], FlatStateEKF):
+            assert_same_rollout(again[position], batch[i])
+            assert_same_filter(mixed[position], filters[i])
+
+
+def test_online_ekf_agrees_with_the_offline_filterpy_pass():
+    """The loop's batched EKF against FlatStateEKF.run (filterpy) on the recorded samples and
+    the applied inputs, nominal input on."""
+    plant, controller, references, x0, ekf, run = _ekf_loop("quadrotor, full flat state", True)
+    rollouts = simulate_batch(plant, controller, references, x0=x0,
+                              estimators=[ekf(10.0) for _ in references], seeds=[1, 2, 3], **run)  # fmt: skip
+    nominal = run["process_model"]
+    for rollout in rollouts:
+        offline = ekf(10.0)
+        z0 = rollout.z_true[0]
+        offline.reset(np.append(z0, nominal.flat_input(z0, 0.0)))
+        result = offline.run(rollout.measurements, process_model=nominal, inputs=rollout.u)
+        scale = np.max(np.abs(result.s), axis=0)
+        np.testing.assert_allclose(
+            rollout.z_hat / scale[:3], result.z / scale[:3], rtol=0, atol=1e-11
+        )
+        np.testing.assert_allclose(
+            rollout.v_hat / scale[3], result.v / scale[3], rtol=0, atol=1e-11
+        )
+        np.testing.assert_array_equal(rollout.updated, result.updated)
+
+
+class StandInSensor:
+    """A duck-typed sensor with one-state ``h``/``jacobian``/``measure`` only (no batch)."""
+
+    def __init__(self) -> None:
+        self.dim, self.noise_std, self.dropout = 1, np.array([1e-3]), 0.0
+
+    def h(self, s: np.ndarray) -> np.ndarray:
+        assert s.shape == (4,)
+        return s[:1].copy()
+
+    def jacobian(self, s: np.ndarray) -> np.ndarray:
+        assert s.shape == (4,)
+        return np.eye(4)[:1]
+
+    def measure(self, s_true: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.h(s_true) + self.noise_std * rng.standard_normal(1)
+
+
+def test_a_sensor_without_batches_still_closes_the_loop():
+    """Not a Sensor: measured row by row, its filter stepped alone (filterpy), the same as the
+    offline pass bit for bit."""
+    plant, nominal = make_system("quadrotor_1d"), make_system("quadrotor_1d", variant="nominal")
+    sensor = StandInSensor()
+    filters = [FlatStateEKF(3, 0.01, sensor, process_noise=10.0) for _ in range(2)]
+    rollouts = simulate_batch(
+        plant, NominalLQR(nominal, lqr_clf(3, QUADROTOR_Q, 0.1)), [TimeSine(1.0, 1.0)] * 2,
+        duration=0.5, control_dt=0.01, sim_dt=0.01, sensor=sensor, estimators=filters,
+        seeds=[0, 1],
+    )  # fmt: skip
+    for rollout in rollouts:
+        offline = FlatStateEKF(3, 0.01, sensor, process_noise=10.0)
+        offline.reset(np.append(rollout.z_true[0], plant.flat_input(rollout.z_true[0], 0.0)))
+        np.testing.assert_array_equal(rollout.z_hat, offline.run(rollout.measurements).z)
+
+
+class VaryingController(OpenLoop):
+    """Diagnostics that come and go, per-channel arrays, strings, None inside object arrays and
+    numeric arrays of several dtypes, all from one row-wise rule."""
+
+    def compute(self, t: float, z_hat: np.ndarray, reference: Reference):
+        diagnostics = self.diagnostics(t, z_hat[None])
+        return float(np.sin(t)), {key: value[0] for key, value in diagnostics.items()}
+
+    @staticmethod
+    def diagnostics(t: float, z_hat: np.ndarray) -> dict[str, np.ndarray]:
+        rows = z_hat.shape[0]
+        diagnostics = {
+            "value": z_hat[:, 0] * 2.0,
+            "count": (z_hat[:, 0] > 0).astype(int) + round(100 * t),
+            "flag": z_hat[:, 0] > 0,
+            "channels": np.stack([z_hat[:, 0], -z_hat[:, 0]], axis=1),
+            "status": np.array(["ok" if t < 0.05 else "late"] * rows, dtype=object),
+            "maybe": np.array([1.5 if t > 0.03 else None] * rows, dtype=object),
+        }
+        if t > 0.045:
+            diagnostics["late_key"] = np.full(rows, t)
+        return diagnostics
+
+
+class VaryingBatchController(VaryingController):
+    def compute_batch(self, t: float, z_hat: np.ndarray, references: list[Reference]):
+        return np.full(z_hat.shape[0], np.sin(t)), self.diagnostics(t, z_hat)
+
+
+def test_batched_diagnostics_equal_the_per_rollout_ones():
+    plant = make_system("pendulum")
+    references = [Sinusoid(0.3, 1.0), Sinusoid(-0.2, 2.0)]
+    x0 = np.array([[0.1, 0.0], [-0.1, 0.0]])
+    run = {"duration": 0.1, "control_dt": 0.01, "sim_dt": 0.01}
+    batch = simulate_batch(plant, VaryingBatchController(None), references, x0=x0, **run)
+    for i, rollout in enumerate(batch):
+        single = simulate(plant, VaryingController(None), references[i], x0=x0[i], **run)
+        assert_same_rollout(rollout, single)
+    d = batch[1].diagnostics
+    assert d["channels"].shape == (10, 2) and d["count"].dtype.kind == "i"
+    assert d["flag"].dtype == object  # numpy.bool_ scalars are not numbers to _stack_values
+    assert list(d["status"][4:6]) == ["ok", "late"]
+    np.testing.assert_array_equal(d["late_key"][:5], np.nan)
+    np.testing.assert_array_equal(d["maybe"][:4], np.nan)
+
+
+def _reference_stack(values: list[Any]) -> np.ndarray:
+    """The stacking rule spelled out: numeric (numbers, or numeric arrays of one shape) with
+    None as NaN, else an object array."""
+    present = [v for v in values if v is not None]
+    numeric = (
+        all(
+            (v.dtype.kind in "biuf")
+            if isinstance(v, np.ndarray)
+            else isinstance(v, (int, float, np.number))
+            for v in present
+        )
+        and len({np.shape(v) for v in present}) <= 1
+    )
+    if not numeric:
+        return np.asarray(values, dtype=object)
+    fill = np.full(np.shape(present[0]), np.nan) if present else np.nan
+    return np.asarray([fill if v is None else v for v in values])
+
+
+@pytest.mark.parametrize(
+    "values",
+    [
+        [1.0, 2.5, np.float64(3.0)],
+        [True, False, None],
+        [1, None, 3],
+        [np.int64(2), 1.5],
+        [None, None],
+        [np.True_, np.False_],
+        ["solved", None, "fallback"],
+        [np.array([1.0, 2.0]), None, np.array([3.0, 4.0])],
+        [np.array([1.0, 2.0]), np.array([1.0])],
+        [1.0, "x"],
+        [np.array([True, False]), np.array([False, False])],
+    ],
+)
+def test_diagnostic_values_stack_by_the_rule(values):
+    got, expected = _stack_values(values), _reference_stack(values)
+    assert got.dtype == expected.dtype and got.shape == expected.shape
+    if got.dtype != object:
+        np.testing.assert_array_equal(got, expected)  # NaN where NaN
+    for a, b in zip(got, expected, strict=True):
+        assert type(a) is type(b)
+        if got.dtype == object:
+            np.testing.assert_array_equal(a, b)
