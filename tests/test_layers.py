@@ -26,7 +26,12 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("flatgp_torch.systems", "flatgp_torch.references", "flatgp_torch.gp.np_kernels"),
     ("flatgp_torch.gp.defaults",),
     ("flatgp_torch.gp.posterior_file", "flatgp_torch.sensors", "flatgp_torch.flat_chains"),
-    ("flatgp_torch.gp", "flatgp_torch.estimation", "flatgp_torch.control"),
+    (
+        "flatgp_torch.gp",
+        "flatgp_torch.estimation",
+        "flatgp_torch.batch_estimation",
+        "flatgp_torch.control",
+    ),
     ("flatgp_torch.simulation",),
     ("flatgp_torch.config_plant",),
     ("flatgp_torch.config_schema",),
