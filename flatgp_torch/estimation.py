@@ -159,7 +159,10 @@ class FlatStateEKF:
     Built on :class:`filterpy.kalman.ExtendedKalmanFilter` (composition); see the module
     docstring for the process model and how the nominal input ``v_input`` enters. The update
     linearises ``sensor.h`` at the predicted mean (its ``jacobian``); NaN channels of a
-    measurement are left out, an all-NaN (dropped) sample skips the update.
+    measurement are left out, an all-NaN (dropped) sample skips the update. In the closed loop of
+    :func:`~flatgp_torch.simulation.simulate` the filter is stepped as a row of a
+    :class:`~flatgp_torch.batch_estimation.BatchFlatStateEKF` (the same equations) and left in
+    its final state (:attr:`state`, :meth:`restore`).
 
     Args:
         n: flat order (length of :math:`z`); the filter state has ``n + 1`` entries. Or the
