@@ -178,10 +178,20 @@ class ControllerBank:
         ]
         keys = dict.fromkeys(key for _, diagnostics in outputs for key in diagnostics)
         stacked = {
-            key: np.array([diagnostics.get(key) for _, diagnostics in outputs], dtype=object)
-            for key in keys
+            key: _column([diagnostics.get(key) for _, diagnostics in outputs]) for key in keys
         }
         return np.array([u for u, _ in outputs], dtype=np.float64), stacked
+
+
+def _column(values: list[Any]) -> np.ndarray:
+    """One diagnostic of the batch's rollouts: a numeric array when every value is a number
+    (or a per-channel array of one shape), which the simulator stacks for the whole batch at
+    once; an object array otherwise (strings, booleans, a missing value), stacked per rollout."""
+    try:
+        array = np.array(values)
+    except ValueError:  # values of different shapes
+        return np.array(values, dtype=object)
+    return array if array.dtype.kind in "iuf" else np.array(values, dtype=object)
 
 
 def batches(specs: Sequence[RolloutSpec]) -> Iterator[list[RolloutSpec]]:

@@ -280,6 +280,11 @@ def test_controller_bank_batch_equals_separate_rollouts() -> None:
         )
         np.testing.assert_array_equal(batched.u, alone.u)
         np.testing.assert_array_equal(batched.z_true, alone.z_true)
+        assert batched.diagnostics.keys() == alone.diagnostics.keys()
+        for key, value in batched.diagnostics.items():  # same kinds of array, same values
+            assert value.dtype == alone.diagnostics[key].dtype, key
+            if key != "solve_time_s":  # wall clock
+                np.testing.assert_array_equal(value, alone.diagnostics[key])
         row, row_alone = rollout_row("x", spec, batched), rollout_row("x", spec, alone)
         assert row["mean_abs_error"] == row_alone["mean_abs_error"] > 0
         saturation.append(row["saturation_rate"])
