@@ -20,10 +20,13 @@ so that a change of load hits them alike:
 * ``clarabel``: the same query + the cvxpy reference (``method="clarabel"``, ``solve_form``);
 * ``cvxpygen`` (optional): the same query and data reduction, the problem solved by the
   generated code;
+* ``query alone``, ``direct filter``, ``clarabel filter``: the two parts of a decision on
+  their own (the filters' ``solve_form`` on the step's affine form, computed untimed);
 * ``scalar exact``: the yardstick of this machine's speed in the same run, today's SISO step
-  (``AffinePosterior.affine_form`` of one output, m = 1, same N, + ``ExactFilter.solve_form``).
+  (``AffinePosterior.affine_form`` of one output, m = 1, same N, + ``ExactFilter.solve_form``),
+  and ``scalar query``: its ``affine_form`` alone.
 
-Printed: median and 99th percentile per path, the query alone, and the ratios of the medians.
+Printed: median and 99th percentile per path and the ratios of the medians to the yardstick.
 """
 
 from __future__ import annotations
@@ -130,21 +133,25 @@ def timed_step(
     name: str,
     data: Any,
     query: np.ndarray,
+    form: tuple[np.ndarray, np.ndarray],
     multi: MultiOutputPosterior,
     single: AffinePosterior,
     solver: MultiInputFilter | None,
     scalar: ExactFilter,
 ) -> tuple[float, bool]:
-    """Wall time and fallback of one decision of path ``name`` at flat state ``query``."""
+    """Wall time and fallback of one decision of path ``name`` at flat state ``query``
+    (``form``: the posterior's affine form there, for the filters alone)."""
     start = time.perf_counter()
-    if name == "scalar exact":
-        form = single.affine_form(query).single_input()
+    if name.startswith("scalar"):
+        single_form = single.affine_form(query).single_input()
+        if name == "scalar query":
+            return time.perf_counter() - start, False
         solution = scalar.solve_form(
-            form, v_des=float(data.v_des[0]), v_nom=float(data.v_nom[0]), w=float(data.w[0]),
-            h=data.h,
+            single_form, v_des=float(data.v_des[0]), v_nom=float(data.v_nom[0]),
+            w=float(data.w[0]), h=data.h,
         )  # fmt: skip
         return time.perf_counter() - start, bool(solution.fallback)
-    c, sigma = multi.affine_form(query)
+    c, sigma = form if name.endswith("filter") else multi.affine_form(query)
     if solver is None:  # "query alone"
         return time.perf_counter() - start, False
     solve = solver.solve if name.endswith("solve") else solver.solve_form
@@ -178,14 +185,16 @@ def decision(steps: int, num_train: int, seed: int, cvxpygen: Path | None) -> No
         scalar = ExactFilter(u_min=float(bounds["u_min"][0]), u_max=float(bounds["u_max"][0]))
 
         names = ["direct", "direct, solve", "clarabel", *(["cvxpygen"] * (cvxpygen is not None))]
-        names += ["query alone", "scalar exact"]
+        names += ["query alone", "direct filter", "clarabel filter", "scalar exact"]
+        names += ["scalar query"]
         times: dict[str, list[float]] = {name: [] for name in names}
         fallbacks = dict.fromkeys(names, 0)
         for k in range(steps):
+            form = multi.affine_form(queries[k])
             for name in names:
-                solver = filters.get(name.split(",")[0])
+                solver = filters.get(name.split(",")[0].split(" ")[0])
                 paths = (multi, single, solver, scalar)
-                elapsed, fallback = timed_step(name, steps_data[k], queries[k], *paths)
+                elapsed, fallback = timed_step(name, steps_data[k], queries[k], form, *paths)
                 times[name].append(elapsed * 1e6)
                 fallbacks[name] += fallback
         medians = {name: float(np.median(record)) for name, record in times.items()}

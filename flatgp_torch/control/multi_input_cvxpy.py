@@ -81,9 +81,10 @@ class CvxpyFilterProblem:
         data: FilterData,
         u_min: NDArray[np.float64],
         u_max: NDArray[np.float64],
-        settings: dict[str, Any],
+        settings: tuple[tuple[str, Any], ...],
     ) -> tuple[NDArray[np.float64] | None, str]:
-        """Solve one instance with Clarabel ``settings`` (passed through ``cvxpy.Problem.solve``).
+        """Solve one instance with Clarabel ``settings``, ``(name, value)`` pairs passed through
+        ``cvxpy.Problem.solve``.
 
         Returns ``(u, "optimal" | "optimal_inaccurate")`` or ``(None, fallback status)``.
         """
@@ -99,7 +100,7 @@ class CvxpyFilterProblem:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", _CVXPY_INACCURATE_WARNING, UserWarning)
                 # no warm start from a previous (possibly degenerate) solution: see clarabel.py
-                self.problem.solve(solver=self._cp.CLARABEL, warm_start=False, **settings)
+                self.problem.solve(solver=self._cp.CLARABEL, warm_start=False, **dict(settings))
         except self._cp.SolverError:
             return None, FALLBACK_SOLVER_ERROR
         status = self.problem.status

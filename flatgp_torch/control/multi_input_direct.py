@@ -21,8 +21,8 @@ hands them to ``DefaultSolver.update``; no cvxpy.
 
 from __future__ import annotations
 
+import math
 import re
-from collections.abc import Mapping
 from typing import Any
 
 import clarabel
@@ -157,21 +157,26 @@ class DirectFilterProblem:
         return solver
 
     def run(
-        self, data: FilterData, u_min: FloatArray, u_max: FloatArray, settings: Mapping[str, Any]
+        self,
+        data: FilterData,
+        u_min: FloatArray,
+        u_max: FloatArray,
+        settings: tuple[tuple[str, Any], ...],
     ) -> tuple[FloatArray | None, str]:
-        """Solve one instance with Clarabel ``settings`` (attributes of ``clarabel.DefaultSettings``).
+        """Solve one instance with Clarabel ``settings``, sorted ``(name, value)`` pairs of
+        attributes of ``clarabel.DefaultSettings`` (the key of the solver built for them).
 
         Returns ``(u, "optimal" | "optimal_inaccurate")`` or ``(None, fallback status)``.
         """
         self._fill(data, u_min, u_max)
         try:
-            solution = self._solver(tuple(sorted(settings.items()))).solve()
+            solution = self._solver(settings).solve()
         except Exception:  # e.g. a rejected data update: it must not stop the control loop
             return None, FALLBACK_SOLVER_ERROR
         label = _CLARABEL_STATUS.get(str(solution.status))
         if label is None:
             return None, _fallback_status(solution.status)
-        u = np.array(solution.x[: self._m])
-        if not np.isfinite(u).all():
+        x = solution.x[: self._m]  # a list of floats
+        if not all(map(math.isfinite, x)):
             return None, FALLBACK_NONFINITE_SOLUTION
-        return u, label
+        return np.array(x), label

@@ -32,7 +32,10 @@ same :class:`MultiInputSolution`:
   without slack, it is the optimum (all KKT conditions hold with zero multipliers).
 
 Statuses as in :mod:`~flatgp_torch.control.socp`: ``optimal``, ``optimal_inaccurate``, the
-``_retried`` variants (the solve repeated with ``equilibrate_enable=False`` after a failure) and
+``_retried`` variants (after a failure the solve repeated with ``equilibrate_enable=False``, and
+on the direct path, if that fails too, by the cvxpy reference: on 41 of 12,800 steps of the
+planar quadrotor's run Clarabel's own API stopped with ``InsufficientProgress``, twice, where
+the reference solved the same data; a chance row 1e-5 dependent on :math:`u` was far inactive) and
 ``fallback:<reason>`` (``nonfinite_input``: NaN or infinity in the data, the input is then 0
 clipped to the bounds and every slack NaN; ``no_input_effect`` when :math:`u` changes no
 prediction, i.e. :math:`\operatorname{tr} Q` below
@@ -51,7 +54,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -178,13 +181,21 @@ class MultiInputFilter:
             self.p, self.m, rows,
             tuple(np.isfinite(self.u_min).tolist()), tuple(np.isfinite(self.u_max).tolist()),
         )  # fmt: skip
-        if solver_settings:
-            self._problem = _PROBLEMS[method](structure)
-        else:
-            self._problem = _shared_problem(method, structure)
-        self._attempts = [solver_settings]
+        self._structure, self._shared = structure, not solver_settings
+        self._problem = self._problem_of(method)
+        attempts = [solver_settings]
         if solver_settings.get("equilibrate_enable", True):
-            self._attempts.append({**solver_settings, "equilibrate_enable": False})
+            attempts.append({**solver_settings, "equilibrate_enable": False})
+        self._attempts = [tuple(sorted(settings.items())) for settings in attempts]
+        self._reference: Any = None  # the direct path's last attempt, built at its first need
+        self._bounds = list(zip(self.u_min.tolist(), self.u_max.tolist(), strict=True))
+
+    def _problem_of(self, method: MultiInputMethod) -> Any:
+        """This filter's problem of ``method`` (shared by the filters of its structure, unless
+        it has its own solver settings)."""
+        if self._shared:
+            return _shared_problem(method, self._structure)
+        return _PROBLEMS[method](self._structure)
 
     def _arrays(
         self, c: ArrayLike, sigma: ArrayLike, vectors: Iterable[ArrayLike], z: ArrayLike | None
@@ -278,18 +289,29 @@ class MultiInputFilter:
         if not data.hessian.trace() >= INPUT_EFFECT_MIN:
             return self._result(data, self._zero.copy(), FALLBACK_NO_INPUT_EFFECT, start)
         if self.method == "direct":
-            free = _free_minimiser(data, self.u_min, self.u_max)
+            free = _free_minimiser(data, self._bounds)
             if free is not None:
-                return self._result(data, free, STATUS_OPTIMAL, start, optimal=True)
+                u, excess = free
+                slacks = np.maximum(excess, 0.0, out=excess)
+                return self._solution(data, u, slacks, STATUS_OPTIMAL, start, optimal=True)
         failure = ""
-        for attempt, settings in enumerate(self._attempts):
-            u, label = self._problem.run(data, self.u_min, self.u_max, settings)
+        for attempt, (problem, settings) in enumerate(self._solves()):
+            u, label = problem.run(data, self.u_min, self.u_max, settings)
             if u is None:
-                failure = label
+                failure = label if problem is self._problem else failure  # the method's own
                 continue
             status = label + (RETRIED_SUFFIX if attempt else "")
             return self._result(data, u, status, start, optimal=True)
         return self._fallback(data, failure, start)
+
+    def _solves(self) -> Iterator[tuple[Any, tuple[tuple[str, Any], ...]]]:
+        """The attempts in order: ``(problem, settings)`` (module docstring, statuses)."""
+        for settings in self._attempts:
+            yield self._problem, settings
+        if self.method == "direct":
+            if self._reference is None:
+                self._reference = self._problem_of("clarabel")
+            yield self._reference, self._attempts[0]
 
     def _nonfinite(self, start: float) -> MultiInputSolution:
         """Non-finite data: the input 0 clipped to the bounds, every slack NaN."""
@@ -315,7 +337,18 @@ class MultiInputFilter:
         infinite bound, as there.
         """
         u = np.minimum(np.maximum(u, self.u_min), self.u_max)
-        slacks = np.maximum(data.excess(u), 0.0)
+        return self._solution(data, u, np.maximum(data.excess(u), 0.0), status, start, optimal)
+
+    def _solution(
+        self,
+        data: FilterData,
+        u: FloatArray,
+        slacks: FloatArray,
+        status: str,
+        start: float,
+        optimal: bool,
+    ) -> MultiInputSolution:
+        """The solution of an input ``u`` within the bounds and its ``slacks`` (:meth:`_result`)."""
         if not self._boxed:
             u, slacks = self._flat_choice(data, u, slacks, optimal)
         return MultiInputSolution(
@@ -341,17 +374,26 @@ class MultiInputFilter:
         return u, slacks
 
 
-def _free_minimiser(data: FilterData, u_min: FloatArray, u_max: FloatArray) -> FloatArray | None:
-    r"""The unconstrained minimiser if it is the optimum (inside the bounds, every :math:`e_r \le 0`).
+def _free_minimiser(
+    data: FilterData, bounds: list[tuple[float, float]]
+) -> tuple[FloatArray, FloatArray] | None:
+    r"""The unconstrained minimiser and its :math:`e_r` if it is the optimum (finite, inside the
+    ``(u_min_k, u_max_k)`` ``bounds``, every :math:`e_r \le 0`).
 
     :math:`Q u = -G_{u0}` by Cholesky (LAPACK ``dposv``); ``None`` if :math:`Q` is not positive
-    definite (a singular :math:`Q`: the minimiser is not unique, the solver picks one).
+    definite (a singular :math:`Q`: the minimiser is not unique, the solver picks one). The
+    checks compare Python floats (exact, and cheaper than numpy calls on ``m`` numbers).
     """
     _, u, info = dposv(data.hessian, -data.gram[1:, 0])
     if info != 0:
         return None
-    inside = bool(np.all((u >= u_min) & (u <= u_max)) and np.isfinite(u).all())
-    return u if inside and bool(np.all(data.excess(u) <= 0.0)) else None
+    values = u.tolist()
+    if not all(
+        lo <= x <= hi and math.isfinite(x) for x, (lo, hi) in zip(values, bounds, strict=True)
+    ):
+        return None
+    excess = data.excess(u)
+    return (u, excess) if all(e <= 0.0 for e in excess.tolist()) else None
 
 
 def solve_multi_input_filter(

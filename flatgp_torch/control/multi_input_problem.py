@@ -85,7 +85,10 @@ class FilterData:
         weights: ``(J + 1,)`` slack weights :math:`\rho, \rho_1, \dots, \rho_J`.
     """
 
-    __slots__ = ("_buffer", "_u_diagonal", "_x", "cone_gram", "gram", "linear", "weights")
+    __slots__ = (
+        "_buffer", "_cone_flat", "_kappa_u", "_u_diagonal", "_x", "cone_gram", "gram", "linear",
+        "weights",
+    )  # fmt: skip
 
     def __init__(self, num_inputs: int, rows: int, weights: FloatArray) -> None:
         width = num_inputs + 1
@@ -97,6 +100,8 @@ class FilterData:
         self.weights = np.array(weights, dtype=np.float64)
         self._x = np.ones(width)  # [1, u], rewritten by excess
         self._u_diagonal = (width + 1) * np.arange(1, width)  # flat indices of S_uu's diagonal
+        self._cone_flat = self.cone_gram.reshape(rows, width * width)
+        self._kappa_u = self.linear[:, 1:]
 
     @property
     def hessian(self) -> FloatArray:
@@ -152,8 +157,8 @@ class FilterData:
         rows, width = self.linear.shape
         linear = np.empty((rows, width)) if linear is None else linear
         factors = np.empty((rows, width, width)) if factors is None else factors
-        kappa_u = self.linear[:, 1:]
-        dependence = self.cone_gram.reshape(rows, -1)[:, self._u_diagonal].sum(axis=1)
+        kappa_u = self._kappa_u
+        dependence = self._cone_flat[:, self._u_diagonal].sum(axis=1)
         dependence += (kappa_u * kappa_u).sum(axis=1)
         scale2 = dependence.tolist()
         for r, size2 in enumerate(scale2):
@@ -203,7 +208,9 @@ class FilterReduction:
             self._s2[1:] = (chance.quantiles[:, None] * chance.input_weights) ** 2
             weights += chance.slack_weights.tolist()
         self.data = FilterData(num_inputs, rows, np.array(weights))
-        self._cone_flat = self.data.cone_gram.reshape(rows, width * width)
+        # views written at every step (made once: a view costs about as much as the operation)
+        self._clf_g, self._clf_s2 = self._g[0], self._s2[0]
+        self._shifted_mean, self._linear_constant = self._shifted[:, 0], self.data.linear[:, 0]
 
     def reduce(
         self,
@@ -217,21 +224,21 @@ class FilterReduction:
     ) -> FilterData:
         r"""Fill and return :attr:`data` from ``c (p, m+1)``, symmetric PSD ``sigma (p, m+1, m+1)``,
         ``v_des``, ``v_nom``, ``w (p,)``, ``h`` and (with chance constraints) ``z``; no checks."""
-        data, g, offsets, shifted = self.data, self._g, self._offsets, self._shifted
-        np.multiply(w, 2.0, out=g[0])
-        np.multiply(w, w, out=self._s2[0])
-        self._s2[0] *= self._clf_scale2
-        offsets[0] = -float(g[0] @ v_nom) - h
+        data, offsets, shifted = self.data, self._offsets, self._shifted
+        np.multiply(w, 2.0, out=self._clf_g)
+        np.multiply(w, w, out=self._clf_s2)
+        self._clf_s2 *= self._clf_scale2
+        offsets[0] = -float(self._clf_g @ v_nom) - h
         if self.chance is not None:
             np.subtract(self.chance.state_weights @ z, self.chance.offsets, out=offsets[1:])
         np.copyto(shifted, c)
-        shifted[:, 0] -= v_des
+        self._shifted_mean -= v_des
         np.matmul(shifted.T, shifted, out=data.gram)
         np.sum(sigma, axis=0, out=self._sigma_sum)
         data.gram += self._sigma_sum
-        np.matmul(g, c, out=data.linear)
-        data.linear[:, 0] += offsets
-        np.matmul(self._s2, sigma.reshape(self.p, -1), out=self._cone_flat)
+        np.matmul(self._g, c, out=data.linear)
+        self._linear_constant += offsets
+        np.matmul(self._s2, sigma.reshape(self.p, -1), out=data._cone_flat)
         return data
 
 

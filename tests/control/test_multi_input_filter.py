@@ -262,9 +262,57 @@ def test_a_raising_solver_is_retried_then_falls_back(method: str, monkeypatch) -
     else:
         monkeypatch.setattr(solver._problem, "_solver", failing)
     solution = solver.solve(instance.c, instance.sigma, **instance.kwargs())
-    assert solution.status == "fallback:solver_error"
     assert len(calls) == 2  # the given settings, then the retry without equilibration
     assert np.all(solution.u >= instance.u_min) and np.all(solution.u <= instance.u_max)
+    if method == "clarabel":
+        assert solution.status == "fallback:solver_error"
+    else:  # the direct path's last attempt: the cvxpy reference, which solves the instance
+        assert solution.status == "optimal_retried"
+        reference = MultiInputFilter(
+            2, 2, u_min=instance.u_min, u_max=instance.u_max, method="clarabel", max_iter=200
+        ).solve(instance.c, instance.sigma, **instance.kwargs())
+        np.testing.assert_array_equal(solution.u, reference.u)
+
+
+def test_the_direct_path_solves_a_planar_quadrotor_step_where_clarabel_stalled(rng) -> None:
+    """A step of the planar quadrotor's evaluation (true state, pitch within +-0.05, the wall
+    chance constraint 1e-5 dependent on u and far inactive) on which Clarabel's own API stopped
+    with InsufficientProgress with and without equilibration; the cvxpy reference, the direct
+    path's last attempt, reaches the L-BFGS-B minimum of the independent objective."""
+    a_d, b_d = discretised_integrator_chains((3, 3), 0.01)
+    wall = (np.eye(6)[0], 0.51, 0.05, 625.0)
+    instance = Instance(
+        c=np.array([
+            [0.929259542275324, -0.010520375730557538, 61.38593635584971],
+            [0.0262026238250965, 1.0225074132224288, -0.7495726398338544],
+        ]),
+        sigma=np.array([
+            [[0.0160211288453862, -0.0003067746597824483, 0.10694094102796825],
+             [-0.0003067746597824483, 0.0001225657817625188, -0.0031139097151536305],
+             [0.10694094102796825, -0.0031139097151536305, 4.155159348179875]],
+            [[0.0036841037209399685, -5.0171809061776015e-05, 0.015104684612524365],
+             [-5.0171809061776015e-05, 0.0006081212510630138, 0.0010623876569227648],
+             [0.015104684612524365, 0.0010623876569227648, 0.5981912197595736]],
+        ]),
+        v_des=np.array([0.06109311875569673, 0.55614125129546]),
+        v_nom=np.array([0.06109311875569673, 0.55614125129546]),
+        w=np.array([-0.005552528019716806, -0.006407746280620269]),
+        h=0.0011037746834602446,
+        u_min=np.array([-math.inf, -0.05]), u_max=np.array([math.inf, 0.05]),
+        chance=[wall], a_d=a_d, b_d=b_d,
+        z=np.array([
+            0.4936018888271696, -0.022309828542415915, -0.12370291820550795,
+            -0.08853232684951831, -0.49436152156183505, 0.08665399449076927,
+        ]),
+    )  # fmt: skip
+    solver = MultiInputFilter(
+        2, 2, u_min=instance.u_min, u_max=instance.u_max, chance=chance_of(instance),
+        method="direct", max_iter=200,  # Clarabel's default; own solvers, no shared history
+    )  # fmt: skip
+    solution = solver.solve(instance.c, instance.sigma, **instance.kwargs(), z=instance.z)
+    assert solution.status == "optimal_retried"
+    best, _ = reference_minimum(instance, rng)
+    assert objective(instance, solution.u) <= best + RELATIVE_GAP * max(1.0, abs(best))
 
 
 @pytest.mark.xfail(

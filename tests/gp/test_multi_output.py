@@ -190,7 +190,7 @@ def test_chunks_of_problems_equal_fits_alone(rng, monkeypatch) -> None:
             )
 
 
-def _numpy_posterior(rng, z, u, profiles, shared_beta, prior_mean=None):
+def _numpy_posterior(rng, z, u, profiles, shared_beta, prior_mean=None, noise=1e-2):
     """An exact AffinePosterior of random hyperparameters (numpy only) on ``(z, u)``."""
     from flatgp_torch.gp.np_kernels import StationaryKernel
 
@@ -204,7 +204,7 @@ def _numpy_posterior(rng, z, u, profiles, shared_beta, prior_mean=None):
     gram = alpha.gram(z, z)
     for j in range(u.shape[1]):
         gram += u[:, j, None] * betas[0 if shared_beta else j].gram(z, z) * u[None, :, j]
-    gram += 1e-2 * np.eye(len(z))
+    gram += noise * np.eye(len(z))
     return AffinePosterior(
         train_inputs=np.column_stack([z, u]), weights=rng.normal(size=len(z)),
         cholesky_factor=np.linalg.cholesky(gram), alpha_kernel=alpha, beta_kernels=betas,
@@ -237,3 +237,23 @@ def test_one_query_of_all_outputs_at_once_equals_each_output(rng) -> None:
     assert uneven.affine_form(z[0]).c.shape == (2, M + 1)
     with pytest.raises(ValueError, match="NaN or inf"):
         posterior.affine_form(np.full(NUM_FLAT, np.nan))
+
+
+def test_stacked_query_of_singular_sigma_is_psd_and_equals_each_output(rng) -> None:
+    """Every training state thrice (three inputs) and noise 1e-14: at those states each Sigma_i
+    is zero to rounding, so some have no Cholesky factor and the stacked query projects them
+    (the others it returns as they are). PSD, and equal to 1e-12 (the prior's scale is 0.5-2)
+    to each output's own affine_form, which always projects."""
+    states = rng.uniform(-1, 1, (10, NUM_FLAT))
+    z, u = np.repeat(states, 3, axis=0), rng.normal(size=(30, M))
+    outputs = [
+        _numpy_posterior(rng, z, u, ("rbf", "rbf"), True, noise=1e-14),
+        _numpy_posterior(rng, z, u, ("matern52", "rbf", "rbf"), False, noise=1e-14),
+    ]
+    posterior = MultiOutputPosterior(outputs)
+    assert posterior._stacked is not None
+    for query in np.concatenate([states, states + 1e-3]):
+        _, sigma = posterior.affine_form(query)
+        for i, output in enumerate(outputs):
+            np.testing.assert_allclose(sigma[i], output.affine_form(query).Sigma, atol=1e-12)
+            assert np.linalg.eigvalsh(sigma[i])[0] >= -1e-15
