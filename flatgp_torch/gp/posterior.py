@@ -29,8 +29,11 @@ For :math:`m = 1` the paper's coefficients are :math:`\gamma = (c_0, c_1, \Sigma
 
 A sparse GP (:mod:`~flatgp_torch.gp.sparse_arrays`) has this form with the inducing points as
 training inputs, :math:`L L^\top = K_{ZZ} + \epsilon I`, :math:`a = L^{-\top}\mu`, :math:`S = R R^\top`
-and :math:`\Sigma = \operatorname{diag}(\dots) + \epsilon e_0 e_0^\top - W^\top W + W^\top R R^\top W`
-(factors, not :math:`Q = L^{-\top}(S - I)L^{-1}`: ``benchmarks/bench_sparse.py``).
+and :math:`\Sigma = \operatorname{diag}(\dots) + \epsilon e_0 e_0^\top + [k_0, \dots, k_m]^\top Q
+[k_0, \dots, k_m]`, :math:`Q = L^{-\top}(S - I)L^{-1}`. Both kinds evaluate the correction through
+one factor, :math:`Q = H_+^\top H_+ - H_-^\top H_-` (:mod:`~flatgp_torch.gp.variance_factor`:
+the exact posterior's :math:`H_- = L^{-1}`), so :math:`\Sigma` is the prior block minus
+:math:`V_-^\top V_- - V_+^\top V_+`, :math:`V_\pm = H_\pm [k_0, \dots, k_m]`: one product per query.
 
 The file format is :mod:`flatgp_torch.gp.posterior_file`, the export from gpytorch
 :mod:`flatgp_torch.gp.export`; loading and querying need numpy, scipy and safetensors only.
@@ -47,7 +50,6 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.blas import dtrmm
-from scipy.linalg.lapack import dtrtri
 
 from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch._psd import project_psd, project_psd_2x2
@@ -64,6 +66,7 @@ from flatgp_torch.gp.prior_mean import (
     resolve_prior_mean,
     single_query_prior_mean,
 )
+from flatgp_torch.gp.variance_factor import exact_variance_factor, sparse_variance_factor
 
 __all__ = [
     "AffinePosterior",
@@ -75,7 +78,8 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-#: Up to this many training points the factor fits in cache and a dense matmul beats TRMM.
+#: Up to this many training points the factor fits in cache and a dense matmul beats TRMM (for
+#: the triangular factor of an exact posterior).
 DENSE_PRODUCT_MAX_N = 512
 #: Bytes of each (m + 1) x B x N temporary of a batched query: chunks of queries small enough
 #: for the element-wise kernel work to stay in cache (measured: 2 MiB beats 32 MiB by ~1.5x).
@@ -111,8 +115,9 @@ class AffinePosterior:
     r"""Latent GP posterior :math:`\psi(z, u) \mid \mathcal{D}` in the affine form of eqs. 11-12.
 
     Usually obtained from :func:`load_posterior`. Everything that does not depend on the query
-    is precomputed here: :math:`L^{-1}` (Fortran order, for one BLAS product per query), the
-    scaled training inputs of each block kernel and the training inputs :math:`u_{ij}`.
+    is precomputed here: the variance factor :math:`H` (:math:`L^{-1}` of an exact posterior;
+    Fortran order, for one BLAS product per query), the scaled training inputs of each block
+    kernel and the training inputs :math:`u_{ij}`.
 
     :param train_inputs: ``(N, n + m)`` training inputs :math:`[z_i, u_i]`.
     :param weights: ``(N,)`` :math:`a = (K + \sigma^2 I)^{-1} (y - m(X))`.
@@ -177,7 +182,12 @@ class AffinePosterior:
         )
         self._prior_covariance = np.diag(outputscales[self._row_block])
         self._prior_covariance[0, 0] += variance_jitter
-        self._variational_factor = variational_factor
+        self._sparse = variational_factor is not None
+        self._variance = (
+            exact_variance_factor(cholesky_factor)
+            if variational_factor is None
+            else sparse_variance_factor(cholesky_factor, variational_factor)
+        )
         self._inverse_lengthscales = np.stack([b.inverse_lengthscales(self._n) for b in blocks])
         z_train = train_inputs[:, None, : self._n] * self._inverse_lengthscales  # (N, K, n)
         self._scaled_train = np.ascontiguousarray(z_train.transpose(1, 2, 0))  # (K, n, N)
@@ -195,7 +205,6 @@ class AffinePosterior:
         self._rows_are_blocks = self._row_block.tolist() == list(range(len(blocks)))
         self._block_profiles = tuple(block.profile for block in blocks)
         self._weights = np.ascontiguousarray(weights, dtype=np.float64)
-        self._inverse_factor = _lower_triangular_inverse(cholesky_factor)
         self._mean_offset = np.zeros(num_inputs + 1)
         self._mean_offset[0] = mean_constant
         self._mean_constant = float(mean_constant)
@@ -227,11 +236,11 @@ class AffinePosterior:
 
     def query_parts(self) -> QueryParts | None:
         """The :class:`QueryParts` of an exact posterior; ``None`` for a sparse one."""
-        if self._variational_factor is not None:
+        if self._sparse:
             return None
         return QueryParts(
             self._inverse_lengthscales, self._scaled_train, self._block_profiles,
-            self._row_block, self._row_weight, self._inverse_factor, self._weights,
+            self._row_block, self._row_weight, self._variance.matrix, self._weights,
             self._mean_offset, self._prior_covariance, self._prior_mean_of_floats,
         )  # fmt: skip
 
@@ -320,11 +329,12 @@ class AffinePosterior:
         rows *= self._row_weight[:, None, :]
         return rows
 
-    def _whiten(self, rows: FloatArray) -> FloatArray:
-        r""":math:`(L^{-1} k)^\top` of C-ordered ``rows (R, N)``, one BLAS product, C-ordered ``(R, N)``."""
-        if self.num_train <= DENSE_PRODUCT_MAX_N:
-            return rows @ self._inverse_factor.T  # L^{-1} is Fortran-ordered: its .T is C-ordered
-        return dtrmm(1.0, self._inverse_factor, rows.T, lower=1).T
+    def _factor_product(self, rows: FloatArray) -> FloatArray:
+        r""":math:`(H k)^\top` of C-ordered ``rows (R, N)``, one BLAS product, C-ordered ``(R, N)``."""
+        factor = self._variance.matrix
+        if self.num_train <= DENSE_PRODUCT_MAX_N or not self._variance.triangular:
+            return rows @ factor.T  # H is Fortran-ordered: its .T is C-ordered
+        return dtrmm(1.0, factor, rows.T, lower=1).T
 
     def _mean_coefficients(self, rows: FloatArray, queries: FloatArray) -> FloatArray:
         """``c (B, m + 1)`` from the kernel vectors ``rows ((m + 1) B, N)`` of ``queries (B, n)``."""
@@ -341,9 +351,9 @@ class AffinePosterior:
     ) -> tuple[FloatArray, FloatArray]:
         r"""``(c (m+1,), Sigma (m+1, m+1))`` at one ``query (n,)`` (``components``: its floats): the
         per-step path, :meth:`_affine_form_rows` without the batch axis, the small results as Python
-        floats. The Gram matrix :math:`W^\top W` is one SYRK (``w @ w.T``), exactly symmetric."""
+        floats."""
         rows = self._kernel_vectors(query[None])[:, 0]  # (m + 1, N)
-        w = self._whiten(rows)
+        w = self._factor_product(rows)
         c = (rows @ self._weights).tolist()
         c[0] += self._mean_constant
         if self._prior_mean_of_floats is not None:
@@ -363,36 +373,25 @@ class AffinePosterior:
         """``(c (B, m+1), Sigma (B, m+1, m+1))`` for ``queries (B, n)``, one BLAS product."""
         batch, num_train, width = queries.shape[0], self.num_train, self._m + 1
         rows = self._kernel_vectors(queries).reshape(width * batch, num_train)
-        w = self._whiten(rows)
+        w = self._factor_product(rows)
         c = self._mean_coefficients(rows, queries)
         return c, project_psd(self._prior_covariance - self._reduction(w, batch))
 
     def _reduction(self, w: FloatArray, batch: int | None = None) -> FloatArray:
-        r""":math:`W^\top W` (sparse: :math:`- W^\top R R^\top W`) of ``w ((m + 1) B, N)``, ``(B, m + 1,
-        m + 1)`` (``batch=None``: ``(m + 1, m + 1)``); SYRK / einsum products, exactly symmetric."""
-        restored = None if self._variational_factor is None else w @ self._variational_factor
+        r""":math:`V_-^\top V_- - V_+^\top V_+` (exact: :math:`W^\top W`) of the factor product ``w
+        ((m + 1) B, N)``, ``(B, m + 1, m + 1)`` (``batch=None``: ``(m + 1, m + 1)``); SYRK / einsum
+        products, exactly symmetric."""
+        split = self._variance.num_negative
+        negative, positive = w[:, :split], w[:, split:]
         if batch is None:
-            return w @ w.T if restored is None else w @ w.T - restored @ restored.T
-        shape = (self._m + 1, batch, self.num_train)
-        gram = np.einsum("ibn,jbn->bij", w.reshape(shape), w.reshape(shape))
-        if restored is not None:
-            restored = restored.reshape(shape)
-            gram -= np.einsum("ibn,jbn->bij", restored, restored)
+            gram = negative @ negative.T
+            return gram if split == self.num_train else gram - positive @ positive.T
+        negative = negative.reshape(self._m + 1, batch, split)
+        positive = positive.reshape(self._m + 1, batch, self.num_train - split)
+        gram = np.einsum("ibn,jbn->bij", negative, negative)
+        if split < self.num_train:
+            gram -= np.einsum("ibn,jbn->bij", positive, positive)
         return gram
-
-
-def _lower_triangular_inverse(factor: FloatArray) -> FloatArray:
-    """:math:`L^{-1}` (LAPACK ``dtrtri``) in Fortran order, strict upper triangle zeroed.
-
-    Only the lower triangle of ``factor`` is read. The dense-product path of a query needs
-    the explicit zeros; TRMM ignores them.
-    """
-    inverse, info = dtrtri(factor, lower=1)
-    if info != 0:
-        raise ValueError(f"cholesky_factor is singular (LAPACK dtrtri info={info})")
-    for column in range(1, inverse.shape[1]):
-        inverse[:column, column] = 0.0
-    return inverse
 
 
 def load_posterior(

@@ -17,7 +17,8 @@ As :math:`k = a_0(z) + \sum_j u_j a_j(z)` with :math:`a_0 = k_\alpha(Z_z, z)` an
 over: mean coefficients :math:`c_0 = m_\alpha(z) + a_0^\top w`, :math:`c_j = m_{\beta_j}(z) +
 a_j^\top w`, and :math:`\Sigma_{cd} = \delta_{cd}\, \kappa_c + \delta_{c0}\delta_{d0}\,\epsilon
 + a_c^\top Q\, a_d` with :math:`\kappa_0 = k_\alpha(z, z)`, :math:`\kappa_j = k_{\beta_j}(z, z)`:
-per query :math:`O(M n + M^2 m^2)`. :math:`K_{ZZ}` is rebuilt with the numpy kernels of
+per query :math:`O(M n + M^2 m^2)` (the runtime evaluates :math:`a_c^\top Q\, a_d` through a factor of
+:math:`Q`, :mod:`~flatgp_torch.gp.variance_factor`). :math:`K_{ZZ}` is rebuilt with the numpy kernels of
 :mod:`~flatgp_torch.gp.np_kernels`, so a runtime that evaluates :math:`k` with them evaluates
 exactly the kernel the factor was built from.
 """
@@ -62,7 +63,6 @@ class SparsePosteriorArrays:
     :ivar whitened_mean: ``(M,)`` :math:`\mu`.
     :ivar variational_covariance: ``(M, M)`` :math:`S = R R^\top`.
     :ivar mean_weights: ``(M,)`` :math:`w = L^{-\top}\mu`.
-    :ivar variance_matrix: ``(M, M)`` symmetric :math:`Q = L^{-\top}(S - I) L^{-1}`.
     """
 
     inducing_points: FloatArray
@@ -76,7 +76,6 @@ class SparsePosteriorArrays:
     whitened_mean: FloatArray
     variational_covariance: FloatArray
     mean_weights: FloatArray
-    variance_matrix: FloatArray
 
 
 def sparse_posterior_arrays(model: SparseControlAffineGP) -> SparsePosteriorArrays:
@@ -118,9 +117,6 @@ def sparse_posterior_arrays(model: SparseControlAffineGP) -> SparsePosteriorArra
         whitened_mean = distribution.mean.cpu().numpy().copy()
         covariance = distribution.covariance_matrix.cpu().numpy().copy()
     mean_weights = scipy.linalg.solve_triangular(cholesky, whitened_mean, lower=True, trans="T")
-    inverse_factor = scipy.linalg.solve_triangular(cholesky, np.eye(len(points)), lower=True)
-    middle = covariance - np.eye(len(points))
-    variance_matrix = inverse_factor.T @ middle @ inverse_factor
     return SparsePosteriorArrays(
         inducing_points=points.copy(),
         num_inputs=num_inputs,
@@ -133,5 +129,4 @@ def sparse_posterior_arrays(model: SparseControlAffineGP) -> SparsePosteriorArra
         whitened_mean=whitened_mean,
         variational_covariance=covariance,
         mean_weights=mean_weights,
-        variance_matrix=0.5 * (variance_matrix + variance_matrix.T),
     )

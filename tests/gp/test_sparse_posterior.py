@@ -143,6 +143,19 @@ def test_with_inducing_points_at_the_data_and_the_exact_q_it_is_the_exact_poster
     np.testing.assert_allclose(sigma_sparse, sigma_exact, atol=1e-8)
 
 
+def test_an_unfitted_model_predicts_its_prior_like_gpytorch(tmp_path) -> None:
+    r""":math:`\mu = 0`, :math:`S = I` (the construction values): :math:`S - I = 0` has no negative
+    eigenvalue, and the variance is the prior's plus the jitter."""
+    model = SparseControlAffineGP(*control_affine_data(40, seed=13), num_inducing=16).eval()
+    posterior = load_posterior(export_posterior(model, tmp_path / "prior.safetensors"))
+    z, u = _queries(1, 10, seed=14)
+    reference_mean, reference_var = _gpytorch_latent(model, z, u)
+    batch_mean, batch_var = posterior.predict(z, u)
+    np.testing.assert_allclose(batch_mean, reference_mean, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(batch_var, reference_var, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(posterior.predict(z[3], u[3])[1], reference_var[3], rtol=1e-8)
+
+
 def test_the_file_records_the_sparse_kind_and_refuses_a_mixed_one(tmp_path) -> None:
     model = _fitted(1, False, False)
     path = export_posterior(model, tmp_path / "sparse.safetensors", metadata={"run": 1})
@@ -202,3 +215,48 @@ result = [mean.tolist(), var.tolist()]
     reference_mean, reference_var = _gpytorch_latent(model, z, u)
     np.testing.assert_allclose(mean, reference_mean, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(var, reference_var, rtol=1e-8, atol=1e-10)
+
+
+def _random_distribution(num_inducing: int, near_zero: bool, seed: int) -> SparseControlAffineGP:
+    r"""A sparse model on ``M`` data points (its inducing points) with a random whitened :math:`\mu`
+    and :math:`R = 0.5 I + \text{noise}` (:math:`S - I` of both signs), or :math:`R = 10^{-4} I`
+    (:math:`S \approx 0`: the variance at an inducing point is of the order of the jitter)."""
+    x, y = control_affine_data(num_inducing, seed=seed)
+    model = SparseControlAffineGP(x, y, num_inducing=num_inducing)
+    generator = torch.Generator().manual_seed(seed)
+    eye = torch.eye(num_inducing, dtype=DTYPE)
+    noise = torch.randn(num_inducing, num_inducing, generator=generator, dtype=DTYPE)
+    factor = 1e-4 * eye if near_zero else 0.5 * eye + noise.tril(-1) / num_inducing**0.5
+    distribution = model.variational_strategy._variational_distribution
+    with torch.no_grad():
+        distribution.variational_mean.copy_(
+            torch.randn(num_inducing, generator=generator, dtype=DTYPE)
+        )
+        distribution.chol_variational_covar.copy_(factor)
+    return model.eval()
+
+
+@pytest.mark.parametrize("num_inducing", [512, 1024])
+@pytest.mark.parametrize("near_zero", [False, True], ids=["random", "near_zero_variance"])
+def test_many_inducing_points_predict_like_gpytorch(tmp_path, num_inducing, near_zero) -> None:
+    r"""Large :math:`M`, where the stored :math:`Q = L^{-\top}(S - I)L^{-1}` lost up to 2e-7
+    (:mod:`~flatgp_torch.gp.variance_factor`), batched and per step, against gpytorch; near-zero
+    variance (:math:`S \approx 0`) at inducing points, where :math:`k(x, x) + k^\top Q k` cancels."""
+    model = _random_distribution(num_inducing, near_zero, seed=num_inducing + near_zero)
+    posterior = load_posterior(export_posterior(model, tmp_path / "sparse.safetensors"))
+    if near_zero:
+        inducing = model.variational_strategy.inducing_points.detach().numpy()
+        rows = np.random.default_rng(1).choice(num_inducing, 40, replace=False)
+        z, u = inducing[rows, :2], inducing[rows, 2:]
+    else:
+        z, u = _queries(1, 40, seed=12)
+    reference_mean, reference_var = _gpytorch_latent(model, z, u)
+    if near_zero:
+        assert reference_var.max() < 1e-5
+    batch_mean, batch_var = posterior.predict(z, u)
+    np.testing.assert_allclose(batch_mean, reference_mean, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(batch_var, reference_var, rtol=1e-8, atol=1e-10)
+    for i in (0, 21, 39):  # the per-step path
+        one_mean, one_var = posterior.predict(z[i], u[i])
+        np.testing.assert_allclose(one_mean, reference_mean[i], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(one_var, reference_var[i], rtol=1e-8, atol=1e-10)
