@@ -42,6 +42,7 @@ RUNTIME = (
     "flatgp_torch.gp.np_kernels",
     "flatgp_torch.gp.posterior_file",
     "flatgp_torch.gp.posterior",
+    "flatgp_torch.gp.variance_factor",
     "flatgp_torch.gp.inverse_posterior",
     "flatgp_torch.gp.multi_output_file",
     "flatgp_torch.gp.inverse_posterior_file",
