@@ -36,6 +36,12 @@ class PosteriorCheck:
 
     ``mean`` and ``sigma`` are the posterior's :math:`\mu(z_i, u_i)` and
     :math:`\sigma(z_i, u_i)`, ``nominal`` the nominal model's :math:`\hat\psi(z_i, u_i)`.
+    ``gain_agreement`` (one input and one output) is the share of samples at which the
+    posterior's input gain :math:`\partial\mu / \partial u = c_1(z_i)` has the sign of the
+    nominal model's :math:`\hat\beta(z_i)`: a controller that inverts a gain of the wrong sign
+    pushes the wrong way, however small the RMSE of :math:`\mu` along the samples (the input
+    and the state are correlated along one trajectory, so :math:`\alpha` and :math:`\beta` can
+    trade off there).
     """
 
     t: np.ndarray
@@ -44,6 +50,7 @@ class PosteriorCheck:
     sigma: np.ndarray
     nominal: np.ndarray
     beta_half: float
+    gain_agreement: float | None = None
 
     @classmethod
     def of(
@@ -58,6 +65,11 @@ class PosteriorCheck:
     ) -> PosteriorCheck:
         """Predict at the true flat states ``z`` (T, n) under the applied inputs ``u`` (T,)."""
         mean, var = posterior.predict(z, u)
+        gain_agreement = None
+        if np.ndim(u) == 1 and np.ndim(v_true) == 1:
+            gain = posterior.affine_form(z).c[:, 1]
+            nominal_gain = np.asarray(nominal.beta(z), dtype=np.float64).reshape(gain.shape)
+            gain_agreement = float(np.mean(np.sign(gain) == np.sign(nominal_gain)))
         return cls(
             t=np.asarray(t, dtype=np.float64),
             v_true=np.asarray(v_true, dtype=np.float64),
@@ -65,6 +77,7 @@ class PosteriorCheck:
             sigma=np.sqrt(np.maximum(var, 0.0)),
             nominal=np.asarray(nominal.flat_input(z, u), dtype=np.float64),
             beta_half=beta_half,
+            gain_agreement=gain_agreement,
         )
 
     @classmethod
@@ -103,6 +116,7 @@ class PosteriorCheck:
             "nominal_rmse": float(np.sqrt(np.mean((self.nominal - self.v_true) ** 2))),
             "coverage": float(np.mean(np.abs(error) <= self.beta_half * self.sigma)),
             "calibration": calibration(self.mean, self.sigma, self.v_true).to_data(),
+            "input_gain_sign_agreement": self.gain_agreement,
         }
 
 

@@ -51,7 +51,8 @@ FLAT_MAP_RTOL = 1e-9
 def posterior_check_warnings(
     checks: Mapping[str, Mapping[str, Any]], beta_half: float
 ) -> list[str]:
-    """Warnings of the training summary's posterior checks (name -> rmse, nominal_rmse, coverage)."""
+    """Warnings of the training summary's posterior checks (name -> rmse, nominal_rmse, coverage,
+    input_gain_sign_agreement)."""
     found = []
     expected = calibrated_coverage(beta_half)
     for name, check in checks.items():
@@ -64,6 +65,12 @@ def posterior_check_warnings(
             found.append(
                 f"coverage on {name} is {check['coverage']:.1%}, far below the"
                 f" {expected:.1%} of a calibrated posterior at beta^(1/2) = {beta_half:g}"
+            )
+        agreement = check.get("input_gain_sign_agreement")
+        if agreement is not None and agreement < 1.0:
+            found.append(
+                f"the GP's input gain d mu/du has the opposite sign of the nominal model's on"
+                f" {1.0 - agreement:.1%} of {name}: a controller that inverts it pushes the wrong way"
             )
     return found
 

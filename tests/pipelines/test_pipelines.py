@@ -14,6 +14,7 @@ import pytest
 from flatgp_torch import report
 from flatgp_torch.cli import evaluate_main, train_main
 from flatgp_torch.config import config_hash, load_config
+from flatgp_torch.control.affine_form import AffineForm
 from flatgp_torch.control.controllers import NominalLQR
 from flatgp_torch.data import TrainingData
 from flatgp_torch.gp.posterior import load_posterior
@@ -472,3 +473,28 @@ def test_a_non_finite_line_search_on_real_data_no_longer_kills_the_fit(
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
         expected = -mll(model(x), y).item()
     assert record.final_loss[record.best] == pytest.approx(expected, rel=1e-9)
+
+
+def test_the_posterior_check_counts_input_gains_of_the_nominal_sign() -> None:
+    """A posterior whose gain c_1(z) = z_0 against a nominal beta(z) = 1 + z_1: the share of
+    samples with sign(z_0) == sign(1 + z_1), counted by hand."""
+
+    class Linear:
+        def predict(self, z, u):
+            return z[:, 0] * u, np.ones(len(u))
+
+        def affine_form(self, z):
+            c = np.stack([np.zeros(len(z)), z[:, 0]], axis=1)
+            return AffineForm(c, np.tile(np.eye(2), (len(z), 1, 1)))
+
+    class Nominal:
+        def beta(self, z):
+            return 1.0 + z[:, 1]
+
+        def flat_input(self, z, u):
+            return self.beta(z) * u
+
+    z = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [2.0, -3.0, 0.0], [-2.0, -3.0, 0.0]])
+    u = np.ones(4)
+    check = PosteriorCheck.of(Linear(), Nominal(), np.arange(4.0), z, u, z[:, 0], 2.0)
+    assert check.summary()["input_gain_sign_agreement"] == 0.5  # rows 0 and 3 agree

@@ -110,3 +110,17 @@ def test_a_reference_that_needs_more_than_the_input_bound_is_reported() -> None:
     )  # fmt: skip
     assert len(found) == 1 and f"{outside:.1%}" in found[0]
     assert f"{np.max(np.abs(u_ref)):.4g}" in found[0]
+
+
+def test_an_input_gain_of_the_wrong_sign_is_reported() -> None:
+    base = {"rmse": 0.1, "nominal_rmse": 0.17, "coverage": 1.0}
+    checks = {
+        "held_out": {**base, "input_gain_sign_agreement": 0.75},
+        "evaluation_reference": {**base, "input_gain_sign_agreement": 1.0},
+        "multi_output": {**base, "input_gain_sign_agreement": None},
+    }
+    found = posterior_check_warnings(checks, beta_half=2.0)
+    assert found == [
+        "the GP's input gain d mu/du has the opposite sign of the nominal model's on 25.0% of"
+        " held_out: a controller that inverts it pushes the wrong way"
+    ]
