@@ -349,6 +349,11 @@ class _KnownPosterior:
     def predict(self, z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.mean, self.var
 
+    def affine_form(self, z: np.ndarray) -> AffineForm:
+        """Input gain +1 at the first point, -1 at the others."""
+        gain = np.where(np.arange(len(z)) == 0, 1.0, -1.0)
+        return AffineForm(np.stack([np.zeros(len(z)), gain], axis=1), np.zeros((len(z), 2, 2)))
+
 
 def test_posterior_check_summary_by_hand() -> None:
     """Errors 0, 1, -3, 0.5 with sigma 1, 1, 1, 0.2 and beta^(1/2) = 2: within the band for the
@@ -373,6 +378,8 @@ def test_posterior_check_summary_by_hand() -> None:
         for zi, ui, vi in zip(z, u, v_true, strict=True)
     ]
     assert summary["nominal_rmse"] == pytest.approx(np.sqrt(np.mean(np.square(expected))))
+    assert all(nominal.beta(zi) > 0 for zi in z)  # the quadrotor's gain near hover
+    assert summary["input_gain_sign_agreement"] == 0.25  # the first point's +1 only
 
 
 def test_evaluation_reference_check_is_the_nominal_lqr_on_the_first_reference(
