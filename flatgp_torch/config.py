@@ -198,7 +198,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     """
     key, sep, value_text = text.partition("=")
     keys = [part.strip() for part in key.split(".")]
-    if not sep or not all(keys):
+    if not sep or not all(keys) or not all(part.isprintable() for part in keys):
         raise ConfigError("--set", f"expected dotted.key=value, got {text!r}")
     try:
         value = load_strict(value_text) if value_text.strip() else None

@@ -230,6 +230,7 @@ def test_overrides_set_nested_and_list_entries() -> None:
     [
         ("gp.iterations", "--set: expected dotted.key=value, got 'gp.iterations'"),
         ("gp..lr=1", "--set: expected dotted.key=value, got 'gp..lr=1'"),
+        ("0\n0=\x1b", "--set: expected dotted.key=value, got '0\\n0=\\x1b'"),  # stress run
         ("controllers.7.name=socp", "controllers.7: no list entry '7' (length 1)"),
         ("gp.lr.value=1", "gp.lr: cannot set key 'value' inside the scalar value 0.1 (float)"),
         ("gp.lr=[1", "gp.lr: --set value '[1' (line 1, column 3): "),
