@@ -44,15 +44,16 @@ gp:
 controllers:                               # the paper's comparison (Figure 2), in report order
   # max_training_seeds: K runs an entry on the first K training seeds only (seeds: [...] restricts
   # the noise seeds): the *_clarabel entries decide as their exact twins (agreement 1e-4,
-  # tests/control) and are here for the paper's timing, so they run on one training seed.
+  # tests/control) and are here for the paper's timing, so they run on one training seed and one
+  # noise seed: 16 rollouts, 16,000 timed decisions each (every seed: +120 s CPU, experiments.md).
   - {name: nominal_lqr}
   - {name: closed_form}
   - {name: constrained_qp, params: {method: exact}}                        # fast path
-  - {name: constrained_qp, label: constrained_qp_clarabel, params: {method: clarabel}, max_training_seeds: 1}  # as timed in the paper
+  - {name: constrained_qp, label: constrained_qp_clarabel, params: {method: clarabel}, max_training_seeds: 1, seeds: [0]}  # as timed in the paper
   - {name: robust_lqr}                     # [5]: inverse GP, ratio bound (delta 0.05, c0 100)
   - {name: robust_lqr_exact}                                               # our exact-bound variant of [5]
   - {name: socp, params: {beta_half: 2.0, rho: 625.0, method: exact}}      # filter (17), fast path
-  - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}, max_training_seeds: 1}  # as timed in the paper
+  - {name: socp, label: socp_clarabel, params: {beta_half: 2.0, rho: 625.0, method: clarabel}, max_training_seeds: 1, seeds: [0]}  # as timed in the paper
 evaluation:
   scenarios:
     - {kind: t_sin, amplitude: 0.2, omegas: [0.3, 0.5, 0.7, 0.9]}  # y_ref = A t sin(w t) (Figure 2)

@@ -41,6 +41,7 @@ __all__ = [
     "Sinusoid",
     "SmoothStep",
     "SumOfSines",
+    "TabulatedReference",
     "TimeSine",
     "make_reference",
 ]
@@ -364,3 +365,41 @@ def make_reference(spec: Mapping[str, Any]) -> Reference:
     if missing:
         raise ValueError(f"reference {kind!r} needs parameter {missing[0]!r}")
     return cls(**arguments)
+
+
+class TabulatedReference(Reference):
+    r"""``reference`` evaluated once on a time grid, for a loop that asks for it step by step.
+
+    :meth:`flat` at a grid time ``t[k]`` with the tabulated ``orders`` returns copies of row
+    ``k`` of ``reference.flat(t, orders)``, one vectorised evaluation made here; every other
+    query (another time, order or shape) is ``reference``'s own. The closed forms of this
+    module are element-wise, so a row equals the evaluation at ``t[k]`` alone bit for bit
+    (tested); a controller asking for :math:`(z_{ref}, v_{ref})` at every control step then pays
+    a dictionary lookup instead of a fresh evaluation (about 40 us per step for
+    :class:`TimeSine` on this project's machine). Other attributes are ``reference``'s.
+    """
+
+    def __init__(self, reference: Reference, t: FloatArray, orders: int | Sequence[int]) -> None:
+        self.reference = reference
+        self.num_outputs = reference.num_outputs
+        self._orders = orders if isinstance(orders, (int, np.integer)) else tuple(orders)
+        self.table = reference.flat(t, orders)
+        """``(z_ref (T, ...), v_ref (T, ...))`` on the grid."""
+        self._rows = {time: k for k, time in enumerate(np.asarray(t, dtype=np.float64).tolist())}
+
+    def __getattr__(self, name: str) -> Any:  # only for attributes this class does not have
+        if name == "reference":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.reference, name)
+
+    def _derivatives(self, t: FloatArray, order: int) -> FloatArray:
+        return self.reference._derivatives(t, order)
+
+    def flat(self, t: ArrayLike, n: int | Sequence[int]) -> tuple[FloatArray, FloatArray]:
+        orders = n if isinstance(n, (int, np.integer)) else tuple(n)
+        k = self._rows.get(t) if isinstance(t, float) and orders == self._orders else None
+        if k is None:
+            return self.reference.flat(t, n)
+        z_table, v_table = self.table
+        v = v_table[k]
+        return z_table[k].copy(), (v.copy() if isinstance(v, np.ndarray) else v)

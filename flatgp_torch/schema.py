@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import numbers
 import types
@@ -183,6 +184,13 @@ def _convert(annotation: Any, value: Any, path: str) -> Any:
     return _convert_scalar(annotation, value, path)
 
 
+@functools.cache
+def _fields_and_hints(cls: type) -> tuple[dict[str, dataclasses.Field[Any]], dict[str, Any]]:
+    """The fields of dataclass ``cls`` by name and its resolved type hints (once per class)."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    return fields, typing.get_type_hints(cls)
+
+
 def build(cls: type[T], raw: Any, path: str = "") -> T:
     """Build dataclass ``cls`` from mapping ``raw``; missing keys take the field defaults.
 
@@ -193,8 +201,7 @@ def build(cls: type[T], raw: Any, path: str = "") -> T:
         return raw
     if not isinstance(raw, Mapping):
         raise SchemaError(path, f"expected a mapping, got {describe(raw)}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    hints = typing.get_type_hints(cls)
+    fields, hints = _fields_and_hints(cls)
     kwargs = {}
     for key, value in raw.items():
         if key not in fields:

@@ -65,7 +65,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flatgp_torch.batch_estimation import BatchFlatStateEKF
 from flatgp_torch.estimation import FlatStateEKF
-from flatgp_torch.references import Reference
+from flatgp_torch.references import Reference, TabulatedReference
 from flatgp_torch.sensors import Sensor
 from flatgp_torch.systems import FlatSystem
 from flatgp_torch.systems.base import InputBounds, check_input_bounds
@@ -336,9 +336,9 @@ def _run(
     batch, n = len(references), plant.flat_order
     orders = n if plant.num_outputs == 1 else plant.flat_orders
     t = np.arange(steps) * control_dt
-    flats = [reference.flat(t, orders) for reference in references]
-    z_ref = np.stack([flat[0] for flat in flats])
-    v_ref = np.stack([flat[1] for flat in flats])
+    references = [TabulatedReference(reference, t, orders) for reference in references]
+    z_ref = np.stack([reference.table[0] for reference in references])
+    v_ref = np.stack([reference.table[1] for reference in references])
     if x0 is None:
         x = np.asarray(plant.flat_to_state(z_ref[:, 0]), dtype=np.float64)
     else:

@@ -58,7 +58,7 @@ def test_defaults_equal_the_paper_config() -> None:
     plant's, not ours, is the truth), and ``sensor.indices: null`` is the whole flat state.
     One is a modelling choice of the paper config (the bound on the alpha lengthscales, see
     docs/experiments.md). Three set the size of the run, not the experiment: the paper config repeats it over five
-    training seeds on every core, with the cvxpy timing entries on the first training seed only;
+    training seeds on every core, with the cvxpy timing entries on the first training seed and noise seed only;
     the defaults train ``training.seed`` alone on one process.
     """
     paper = cfg.to_dict(cfg.load_config(CONFIG_DIR / "quadrotor_1d.yaml"))
@@ -80,9 +80,9 @@ def test_defaults_equal_the_paper_config() -> None:
     assert defaults["gp"]["alpha_kernel"].pop("min_lengthscale") is None
     timed = [entry for entry in paper["controllers"] if entry["max_training_seeds"] is not None]
     assert [entry["label"] for entry in timed] == ["constrained_qp_clarabel", "socp_clarabel"]
-    for entry in timed:  # the timing entries run on the first of the five training seeds
-        assert entry.pop("max_training_seeds") == 1
-        entry["max_training_seeds"] = None
+    for entry in timed:  # the timing entries run on the first training seed and noise seed
+        assert (entry.pop("max_training_seeds"), entry.pop("seeds")) == (1, [0])
+        entry["max_training_seeds"], entry["seeds"] = None, None
     assert defaults["training"].pop("seeds") is None
     assert paper["execution"].pop("workers") == "auto"
     assert defaults["execution"].pop("workers") == 1

@@ -18,6 +18,7 @@ from flatgp_torch.references import (
     Sinusoid,
     SmoothStep,
     SumOfSines,
+    TabulatedReference,
     TimeSine,
     make_reference,
 )
@@ -224,3 +225,45 @@ def test_planar_kinds_and_errors() -> None:
         PerAxisReference([circle])
     with pytest.raises(ValueError, match="amplitude must be finite"):
         Circle(float("nan"), 1.0)
+
+
+TABULATED = [
+    (TimeSine(0.2, 0.7), 3),
+    (SumOfSines([0.1, -0.3], [0.5, 1.7], [0.2, 0.0], offset=0.4), 4),
+    (SmoothStep(1.5, start=0.5, duration=2.0, smoothness=4), 4),
+    (make_reference({"kind": "circle", "radius": 1.0, "omega": 0.5}), (3, 3)),
+    (
+        make_reference(
+            {"kind": "figure_eight", "amplitude_x": 1.0, "amplitude_z": 0.5, "omega": 0.4}
+        ),
+        (3, 2),
+    ),
+]
+
+
+@pytest.mark.parametrize(("reference", "orders"), TABULATED)
+def test_tabulated_reference_equals_the_evaluation_at_each_time_alone(reference, orders) -> None:
+    """Each grid row equals ``reference.flat`` at that time alone, bit for bit, as a fresh copy."""
+    t = np.arange(400) * 0.01
+    tabulated = TabulatedReference(reference, t, orders)
+    for k in range(t.size):
+        z, v = tabulated.flat(t[k], orders)
+        z_alone, v_alone = reference.flat(t[k], orders)
+        assert np.array_equal(z, z_alone) and np.array_equal(v, v_alone), k
+    z, _ = tabulated.flat(t[3], orders)
+    z[:] = np.nan  # a caller may write into what it gets
+    assert np.array_equal(tabulated.flat(t[3], orders)[0], reference.flat(t[3], orders)[0])
+    np.testing.assert_array_equal(tabulated.table[0], reference.flat(t, orders)[0])
+
+
+def test_tabulated_reference_defers_every_other_query() -> None:
+    """Off-grid times, other orders and arrays of times go to the reference; so do attributes."""
+    reference = TimeSine(0.2, 0.7)
+    tabulated = TabulatedReference(reference, np.arange(10) * 0.1, 3)
+    for t, n in [(0.05, 3), (0.1, 2), (0.1, 4)]:
+        for got, expected in zip(tabulated.flat(t, n), reference.flat(t, n), strict=True):
+            assert np.array_equal(got, expected)
+    times = np.array([0.0, 0.1, 0.25])
+    assert np.array_equal(tabulated.flat(times, 3)[0], reference.flat(times, 3)[0])
+    assert tabulated.amplitude == 0.2 and tabulated.num_outputs == 1
+    assert np.array_equal(tabulated.derivatives(0.3, 5), reference.derivatives(0.3, 5))

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dtrmv
 
 FloatArray = NDArray[np.float64]
 
@@ -147,6 +148,22 @@ class InversePosterior:
         """Number of training points :math:`N`."""
         return self._scaled_inputs.shape[0]
 
+    def _whitened(self, rows: FloatArray) -> FloatArray:
+        r""":math:`L^{-1}` times each row of ``rows (R, N)``, C-ordered (overwritten when ``R = 2``).
+
+        The two rows of one query are each one BLAS ``dtrmv`` with the triangle of
+        :math:`L^{-1}` (Fortran order: the transpose of the C-ordered :math:`L^{-\top}`), which
+        packs nothing, where the dense ``(2, N) @ (N, N)`` product packs the whole factor
+        (the forward posterior's single query: 18 against 36 us at ``N = 250``); a batch is one
+        GEMM.
+        """
+        if rows.shape[0] != 2:
+            return rows @ self._inverse_factor_t
+        inverse_factor = self._inverse_factor_t.T
+        for j, row in enumerate(rows):  # in place for a contiguous row; assigned in any case
+            rows[j] = dtrmv(inverse_factor, row, lower=1, overwrite_x=1)
+        return rows
+
     def predict(self, z: ArrayLike, v: ArrayLike) -> InversePrediction:
         r"""Mean, variance and :math:`v`-derivative of :math:`g` at ``z`` ``(n,)`` / ``(B, n)``, ``v`` ``()`` / ``(B,)``.
 
@@ -169,7 +186,7 @@ class InversePosterior:
         kernel = self._outputscale * np.exp(-0.5 * np.einsum("bnd,bnd->bn", difference, difference))
         derivative = -difference[:, :, -1] * self._inverse_lengthscale[-1] * kernel
         batch = kernel.shape[0]
-        whitened = np.concatenate([kernel, derivative]) @ self._inverse_factor_t
+        whitened = self._whitened(np.concatenate([kernel, derivative]))
         white_k, white_d = whitened[:batch], whitened[batch:]
         result = InversePrediction(
             mean=self._mean_constant + kernel @ self._weights,

@@ -49,7 +49,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.blas import dtrmm
+from scipy.linalg.blas import dtrmm, dtrmv
 
 from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch._psd import project_psd, project_psd_2x2
@@ -336,6 +336,21 @@ class AffinePosterior:
             return rows @ factor.T  # H is Fortran-ordered: its .T is C-ordered
         return dtrmm(1.0, factor, rows.T, lower=1).T
 
+    def _factor_product_one(self, rows: FloatArray) -> FloatArray:
+        r""":meth:`_factor_product` of one query's ``rows (m + 1, N)``, which it overwrites.
+
+        A triangular factor (the exact posterior's :math:`L^{-1}`) multiplies each row by one
+        BLAS ``dtrmv``: it reads only the triangle and packs nothing, where the dense
+        ``(m + 1, N) @ (N, N)`` product packs the factor, zeros included (``m = 1``, one
+        thread: 18 against 36 us at ``N = 250``, 62 against 160 at 500; equal at 100).
+        """
+        if not self._variance.triangular:
+            return self._factor_product(rows)
+        factor = self._variance.matrix
+        for j, row in enumerate(rows):  # in place for a contiguous row; assigned in any case
+            rows[j] = dtrmv(factor, row, lower=1, overwrite_x=1)
+        return rows
+
     def _mean_coefficients(self, rows: FloatArray, queries: FloatArray) -> FloatArray:
         """``c (B, m + 1)`` from the kernel vectors ``rows ((m + 1) B, N)`` of ``queries (B, n)``."""
         c = (rows @ self._weights).reshape(self._m + 1, queries.shape[0]).T
@@ -353,8 +368,8 @@ class AffinePosterior:
         per-step path, :meth:`_affine_form_rows` without the batch axis, the small results as Python
         floats."""
         rows = self._kernel_vectors(query[None])[:, 0]  # (m + 1, N)
-        w = self._factor_product(rows)
         c = (rows @ self._weights).tolist()
+        w = self._factor_product_one(rows)
         c[0] += self._mean_constant
         if self._prior_mean_of_floats is not None:
             alpha_hat, beta_hat = self._prior_mean_of_floats(components)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -52,9 +51,12 @@ def quick_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 #: Rows of configs/quick.yaml, counted from the file: 5 controllers x 2 bounds x 2 omegas x
 #: (1 EKF seed + 1 true-state run); socp_clarabel's ``seeds: [0]`` is the only seed anyway.
 QUICK_ROWS = 40
-#: Rows of configs/quadrotor_1d.yaml: 8 controller entries (both solver paths of the SOCP and
-#: the QP on every seed) x 2 bounds x 4 omegas x (3 EKF seeds + 1 true-state run).
-PAPER_ROWS = 256
+#: Rows of configs/quadrotor_1d.yaml per training seed: 6 controller entries x 2 bounds x
+#: 4 omegas x (3 EKF seeds + 1 true-state run), and the 2 cvxpy timing entries on noise seed 0
+#: only, 2 bounds x 4 omegas x (1 + 1), on the first training seed.
+PAPER_ROWS = 6 * 2 * 4 * 4 + 2 * 2 * 4 * 2
+#: Training seeds of configs/quadrotor_1d.yaml.
+PAPER_TRAINING_SEEDS = 5
 #: (controller, constrained, omega, seed, state_feedback) of socp_clarabel in quick.yaml.
 QUICK_CLARABEL_CELLS = {
     ("socp_clarabel", False, 0.3, 0, "ekf"),
@@ -215,7 +217,7 @@ def test_rollout_specs_cover_the_grid_once() -> None:
         ("socp", True, 0.3, 2, "ekf"),
         ("socp", True, 0.3, 0, "true"),
     }
-    assert {c[3] for c in cells if c[0] == "socp_clarabel"} == {0, 1, 2}  # timed like the paper
+    assert {c[3] for c in cells if c[0] == "socp_clarabel"} == {0}  # the timing entry: seed 0
 
 
 def test_a_controller_limited_to_training_seeds_runs_on_the_first_ones() -> None:
@@ -415,16 +417,17 @@ def test_evaluation_side_never_imports_torch() -> None:
 
 
 @pytest.mark.slow
-def test_paper_run_completes_within_five_minutes(tmp_path: Path) -> None:
-    """The default paper run (train + evaluate, every controller, both settings, 3 seeds)."""
+def test_paper_run_completes(tmp_path: Path) -> None:
+    """The default paper run end to end (train + evaluate, every controller, both settings, five
+    training seeds x 3 noise seeds); its wall time is measured by benchmarks/bench_paper_run.py."""
     paper = REPO / "configs" / "quadrotor_1d.yaml"
-    start = time.perf_counter()
     assert train_main([str(paper), "--set", f"output.runs_root={tmp_path}"]) == 0
     assert evaluate_main([str(paper), "--set", f"output.runs_root={tmp_path}"]) == 0
-    assert time.perf_counter() - start <= 300.0
     (evaluate,) = (tmp_path / "quadrotor_1d").glob("*-evaluate")
     rows = json.loads((evaluate / "results.json").read_text())["rows"]
-    assert len(rows) == PAPER_ROWS
+    timing_rows = 2 * 2 * 4 * 2  # on the first training seed only
+    assert len(rows) == (PAPER_ROWS - timing_rows) * PAPER_TRAINING_SEEDS + timing_rows
+    assert {row["training_seed"] for row in rows} == set(range(PAPER_TRAINING_SEEDS))
 
 
 @pytest.mark.parametrize("restarts", [1, 2])
