@@ -1,7 +1,10 @@
 """How the report names and orders what it shows: controllers, bound settings, scenarios, durations.
 
-The five controllers of the paper come first, in :data:`DISPLAY_NAMES` order, then any other
-controller label in the order it first appears.
+The five controllers of the paper and the variants the shipped configs run next to them (the
+exact-bound robust LQR, and the cvxpy + Clarabel timing entries by their labels
+``constrained_qp_clarabel`` and ``socp_clarabel``) come first, in :data:`DISPLAY_NAMES` order
+(each variant after its controller, as the configs list them), then any other controller label
+in the order it first appears, shown as given.
 """
 
 from __future__ import annotations
@@ -26,8 +29,11 @@ DISPLAY_NAMES = {
     "nominal_lqr": "nominal LQR",
     "closed_form": "closed form",
     "constrained_qp": "constrained QP",
+    "constrained_qp_clarabel": "constrained QP (cvxpy)",
     "robust_lqr": "robust LQR",
+    "robust_lqr_exact": "robust LQR exact",
     "socp": "SOCP",
+    "socp_clarabel": "SOCP (cvxpy)",
 }
 
 

@@ -81,11 +81,11 @@ def test_time_claims_use_the_generic_solver_pair() -> None:
     measured = {c.topic: c for c in claims(_rows(), "true")}
     seed_factor = np.mean([1.0 + 0.05 * s for s in SEEDS])
     clarabel_socp = STEP_TIME["socp_clarabel"] * seed_factor  # pooled over both bound settings
-    pair = measured["socp_clarabel time / constrained_qp_clarabel time"]
+    pair = measured["SOCP (cvxpy) time / constrained QP (cvxpy) time"]
     ratio = clarabel_socp / QP_CLARABEL_TIME
     assert pair.value == pytest.approx(ratio)
     assert pair.verdict == _verdict(1 / COMPARABLE_FACTOR <= ratio <= COMPARABLE_FACTOR)
-    robust = measured["robust LQR time / socp_clarabel time"]
+    robust = measured["robust LQR time / SOCP (cvxpy) time"]
     ratio = STEP_TIME["robust_lqr"] * seed_factor / clarabel_socp
     assert robust.value == pytest.approx(ratio)
     assert robust.verdict == _verdict(ratio >= TWO_ORDERS)
@@ -108,7 +108,7 @@ def test_bounded_claims_without_an_active_bound_are_not_comparable() -> None:
 def test_claims_without_baseline_say_not_measured() -> None:
     rows = [r for r in _rows() if r["controller"] not in ("robust_lqr", "constrained_qp")]
     measured = {c.topic: c for c in claims(rows, "true")}
-    for topic in ("SOCP vs robust LQR, no input bounds", "robust LQR time / socp_clarabel time"):
+    for topic in ("SOCP vs robust LQR, no input bounds", "robust LQR time / SOCP (cvxpy) time"):
         assert measured[topic].value is None
         assert measured[topic].measured.startswith("not measured")
         assert measured[topic].verdict == "not comparable"

@@ -11,7 +11,8 @@ from flatgp_torch.report import labels
 
 def test_display_names() -> None:
     assert labels.display_name("constrained_qp") == "constrained QP"
-    assert labels.display_name("socp_clarabel") == "socp_clarabel"
+    assert labels.display_name("socp_clarabel") == "SOCP (cvxpy)"
+    assert labels.display_name("my_label") == "my_label"
 
 
 def test_controller_order_puts_the_papers_controllers_first() -> None:

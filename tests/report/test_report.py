@@ -128,7 +128,7 @@ def test_report_tables_hold_means_and_half_widths(written_report: tuple[Path, st
                 cells.append(f"{mean:.4g} ± {half_width:.2g}")
             assert f"| A = 0.2, omega = {omega:g} | " + " | ".join(cells) + " |" in paper_setting
     assert (
-        "| scenario | nominal LQR | closed form | robust LQR | SOCP | socp_clarabel |"
+        "| scenario | nominal LQR | closed form | robust LQR | SOCP | SOCP (cvxpy) |"
         in paper_setting
     )
     assert "(n = 3 seeds per cell)" in paper_setting
@@ -150,7 +150,7 @@ def test_report_renders_context_and_coverage(written_report: tuple[Path, str]) -
     assert "| clarabel | 0.0012 |" in markdown
     assert "`heldout.coverage`: 93.8% of the `heldout` points" in markdown
     assert f"{100 * math.erf(2 / math.sqrt(2)):.1f}% for beta^(1/2) = 2" in markdown
-    assert "robust LQR time / socp_clarabel time**: 8x" in section(markdown, "true")
+    assert "robust LQR time / SOCP (cvxpy) time**: 8x" in section(markdown, "true")
     assert "## The paper's claims: verdicts" in markdown
 
 
