@@ -61,6 +61,14 @@ FilterStructure = tuple[int, int, int, tuple[bool, ...], tuple[bool, ...]]
 """``(p, m, rows, lower_finite, upper_finite)``: what fixes the shape of a solver's problem."""
 
 
+MAX_SCALED_CONSTANT = 100.0
+r"""The largest constant :math:`|\kappa_{r,0}| + S_{r,00}^{1/2}` of a row as
+:meth:`FilterData.scaled_rows` hands it to the conic solvers: a row that depends on :math:`u`
+only weakly is scaled to unit dependence only as far as its constant stays below this. On the
+planar quadrotor's stalled wall row (dependence 1e-5, constant -0.02) Clarabel solves at its first
+attempt with any bound from 1 to 1000 (objective within 1e-13), and stalls with 1e4 as without one."""
+
+
 def psd_factor(matrix: FloatArray) -> FloatArray:
     r"""An upper-triangular (or eigen-) factor :math:`L` with :math:`L^\top L = S` of a PSD ``matrix``.
 
@@ -141,10 +149,15 @@ class FilterData:
 
         Each row is divided by the size of its dependence on :math:`u`,
         :math:`s_r = \lVert [\kappa_{r,u}, L_{r,u}] \rVert_F = (\lVert \kappa_{r,u} \rVert^2 +
-        \operatorname{tr} S_{r,uu})^{1/2}` (no factor needed), and its slack weight multiplied by
-        :math:`s_r^2`: the same problem in the slack :math:`d_r / s_r`, but with cones of unit
-        scale (unscaled, a CLF row with a tiny :math:`w` was seen to stop Clarabel at its
-        iteration limit). The factor :math:`L_r / s_r` is :func:`psd_factor` of :math:`S_r / s_r^2`.
+        \operatorname{tr} S_{r,uu})^{1/2}` (no factor needed), but by at least
+        :math:`c_r / C` with :math:`c_r = |\kappa_{r,0}| + S_{r,00}^{1/2}` the size of its constant
+        and :math:`C` = :data:`MAX_SCALED_CONSTANT`, and its slack weight multiplied by the
+        square of that divisor: the same problem in the slack :math:`d_r / s_r`, but with cones
+        of unit scale and constants of at most :math:`C` (unscaled, a CLF row with a tiny
+        :math:`w` was seen to stop Clarabel at its iteration limit; scaled to unit dependence
+        alone, a planar quadrotor's wall row, dependence 1e-5 and constant -0.02, became a
+        constant of -2000 and stopped it with InsufficientProgress). The factor
+        :math:`L_r / s_r` is :func:`psd_factor` of :math:`S_r / s_r^2`.
         A row that does not involve :math:`u` (:math:`s_r = 0`, or so small that its square
         underflows) has its slack fixed by the data, :math:`\max(e_r, 0)`, whatever the input; it is
         replaced by :math:`-1 + \lVert e_0^\top x \rVert \le d_r` (met with :math:`d_r = 0`, a
@@ -160,7 +173,10 @@ class FilterData:
         kappa_u = self._kappa_u
         dependence = self._cone_flat[:, self._u_diagonal].sum(axis=1)
         dependence += (kappa_u * kappa_u).sum(axis=1)
-        scale2 = dependence.tolist()
+        constant = np.abs(self.linear[:, 0]) + np.sqrt(np.maximum(self.cone_gram[:, 0, 0], 0.0))
+        constant *= 1.0 / MAX_SCALED_CONSTANT
+        scale2 = np.where(dependence > 0.0, np.maximum(dependence, constant * constant), 0.0)
+        scale2 = scale2.tolist()
         for r, size2 in enumerate(scale2):
             if size2 > 0.0:
                 np.divide(self.linear[r], math.sqrt(size2), out=linear[r])

@@ -277,8 +277,10 @@ def test_a_raising_solver_is_retried_then_falls_back(method: str, monkeypatch) -
 def test_the_direct_path_solves_a_planar_quadrotor_step_where_clarabel_stalled(rng) -> None:
     """A step of the planar quadrotor's evaluation (true state, pitch within +-0.05, the wall
     chance constraint 1e-5 dependent on u and far inactive) on which Clarabel's own API stopped
-    with InsufficientProgress with and without equilibration; the cvxpy reference, the direct
-    path's last attempt, reaches the L-BFGS-B minimum of the independent objective."""
+    with InsufficientProgress with and without equilibration while the rows were scaled to unit
+    dependence (its constant became -2000); with the scale bounded by the constant
+    (MAX_SCALED_CONSTANT) its first attempt reaches the L-BFGS-B minimum of the independent
+    objective."""
     a_d, b_d = discretised_integrator_chains((3, 3), 0.01)
     wall = (np.eye(6)[0], 0.51, 0.05, 625.0)
     instance = Instance(
@@ -310,18 +312,15 @@ def test_the_direct_path_solves_a_planar_quadrotor_step_where_clarabel_stalled(r
         method="direct", max_iter=200,  # Clarabel's default; own solvers, no shared history
     )  # fmt: skip
     solution = solver.solve(instance.c, instance.sigma, **instance.kwargs(), z=instance.z)
-    assert solution.status == "optimal_retried"
+    assert solution.status == "optimal"
     best, _ = reference_minimum(instance, rng)
     assert objective(instance, solution.u) <= best + RELATIVE_GAP * max(1.0, abs(best))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: cvxpy + Clarabel stop at their iteration limit (user_limit, also with "
-    "max_iter=1000 or without equilibration) on this generic instance, found by "
-    "scripts/stress.sh; the direct path solves it. The reference then falls back as documented.",
-)
 def test_the_cvxpy_reference_solves_generic_instance_27406() -> None:
+    """cvxpy + Clarabel stopped at their iteration limit on this instance (found by
+    scripts/stress.sh; also with max_iter=1000 or without equilibration) until the rows' scale
+    was bounded by their constants (MAX_SCALED_CONSTANT)."""
     instance = random_instance(np.random.default_rng(27406), "generic")
     direct = solve(instance, "direct")
     assert direct.status == "optimal"
