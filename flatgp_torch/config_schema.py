@@ -25,7 +25,7 @@ from flatgp_torch.config_plant import (
     is_per_channel,
 )
 from flatgp_torch.control.settings import FILTER_METHODS, FilterSettings
-from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE
+from flatgp_torch.gp.defaults import MAX_CHOLESKY_SIZE, OUTPUTSCALE_LOWER_BOUND
 from flatgp_torch.schema import (
     ALL_POSITIVE,
     NON_EMPTY,
@@ -182,12 +182,29 @@ class KernelConfig:
     lengthscale of the block below, :math:`\ell_d \ge \ell_{\min}` (``null``: the library's
     bound, ``gp.defaults.LENGTHSCALE_LOWER_BOUND`` = 1e-4, which also applies to smaller values), e.g.
     to keep the :math:`\beta` block from fitting the estimation noise of the targets.
+
+    ``max_outputscale`` bounds the block's outputscale above, :math:`\sigma^2 \le
+    \sigma^2_{\max}` (``null``: unbounded; it must exceed the library's lower bound
+    ``gp.defaults.OUTPUTSCALE_LOWER_BOUND`` = 1e-6). With ``nominal_mean`` the block models the
+    residual of the nominal model, a priori :math:`\beta(z) - \hat\beta(z) \sim
+    \mathcal N(0, \sigma^2)`, so :math:`\sigma_{\max}` states how well the nominal input gain
+    is known: the fit can no longer explain the data by a gain residual of many
+    :math:`\sigma_{\max}` (e.g. one that flips the gain's sign) at no cost in prior probability.
     """
 
     kind: Literal["rbf", "matern"] = "rbf"
     nu: Literal[0.5, 1.5, 2.5] = 2.5
     ard: bool = True
     min_lengthscale: float | None = field(default=None, metadata=POSITIVE)
+    max_outputscale: float | None = field(default=None, metadata=POSITIVE)
+
+    def __post_init__(self) -> None:
+        if self.max_outputscale is not None and self.max_outputscale <= OUTPUTSCALE_LOWER_BOUND:
+            raise ConfigError(
+                "max_outputscale",
+                f"must be above the outputscale's lower bound {OUTPUTSCALE_LOWER_BOUND:g},"
+                f" got {self.max_outputscale!r}",
+            )
 
 
 #: Optimiser steps of one fit: a bound that catches a typo (``1e23``) before a run that would

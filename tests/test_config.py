@@ -136,6 +136,19 @@ def test_paper_config_states_the_paper_values() -> None:
             {"gp": {"alpha_kernel": {"min_lengthscale": "wide"}}},
             "gp.alpha_kernel.min_lengthscale: expected a finite number, got 'wide' (str)",
         ),
+        (
+            {"gp": {"beta_kernel": {"max_outputscale": 0}}},
+            "gp.beta_kernel.max_outputscale: must be > 0, got 0",
+        ),
+        (
+            {"gp": {"beta_kernel": {"max_outputscale": 1e-7}}},
+            "gp.beta_kernel.max_outputscale: must be above the outputscale's lower bound 1e-06,"
+            " got 1e-07",
+        ),
+        (
+            {"gp": {"alpha_kernel": {"max_outputscale": "tight"}}},
+            "gp.alpha_kernel.max_outputscale: expected a finite number, got 'tight' (str)",
+        ),
         ({"gp": [1]}, "gp: expected a mapping, got [1] (list)"),
         (
             {"lqr": {"Q": [1, -1, 1]}},
@@ -288,6 +301,13 @@ def test_config_is_frozen() -> None:
         config.gp = cfg.GpConfig()  # type: ignore[misc]
     with pytest.raises(TypeError):
         config.system.true_params["tau"] = 1.0  # type: ignore[index]
+
+
+def test_max_outputscale_defaults_to_unbounded_and_is_overridable() -> None:
+    assert cfg.from_dict({}).gp.beta_kernel.max_outputscale is None
+    config = cfg.from_dict(cfg.apply_overrides({}, ["gp.beta_kernel.max_outputscale=100"]))
+    assert config.gp.beta_kernel.max_outputscale == 100.0
+    assert config.gp.alpha_kernel.max_outputscale is None
 
 
 def test_min_lengthscale_defaults_to_the_library_bound_and_is_overridable() -> None:

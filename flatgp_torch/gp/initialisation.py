@@ -15,6 +15,8 @@ so that the prior variance :math:`k(x, x)` matches :math:`s^2` on average (a zer
 (:data:`~flatgp_torch.gp.defaults.LENGTHSCALE_LOWER_BOUND`,
 :data:`~flatgp_torch.gp.defaults.OUTPUTSCALE_LOWER_BOUND`) by tightening gpytorch's default
 ``Positive`` constraint.
+A block given an ``Interval`` constraint (e.g. the config's ``max_outputscale``) keeps it,
+and a value above the midpoint of its bounds starts at the midpoint.
 """
 
 from __future__ import annotations
@@ -67,9 +69,13 @@ def _bounded_below(module: Kernel, parameter_name: str, bound: float) -> Interva
 
 
 def _clear_of_bound(value: torch.Tensor, constraint: Interval) -> torch.Tensor:
-    """``value``, raised to twice a positive lower bound (at the bound the raw value is -inf)."""
+    r"""``value``, raised to twice a positive lower bound :math:`a` (at the bound the raw value
+    is -inf), then lowered to the midpoint :math:`(a + b) / 2` of a finite upper bound :math:`b`
+    (at :math:`b` it is +inf, and gpytorch's sigmoid is flat near it)."""
     lower = constraint.lower_bound.to(value)
-    return torch.where(lower > 0, torch.maximum(value, 2 * lower), value)
+    upper = constraint.upper_bound.to(value)
+    raised = torch.where(lower > 0, torch.maximum(value, 2 * lower), value)
+    return torch.where(torch.isfinite(upper), torch.minimum(raised, (lower + upper) / 2), raised)
 
 
 def _initialise_block(

@@ -21,6 +21,7 @@ from threadpoolctl import threadpool_limits
 
 from flatgp_torch.config import ConfigError, GpConfig, KernelConfig
 from flatgp_torch.data import TrainingData
+from flatgp_torch.gp.defaults import OUTPUTSCALE_LOWER_BOUND
 from flatgp_torch.pipelines.components import Components
 
 __all__ = [
@@ -37,10 +38,16 @@ __all__ = [
 
 
 def block_kernel(spec: KernelConfig, n: int) -> Any:
-    """``ScaleKernel(RBF | Matern(nu))`` of a kernel section; hyperparameters are set from the data
-    by :meth:`~flatgp_torch.ControlAffineGP.initialise_from_data`."""
+    r"""``ScaleKernel(RBF | Matern(nu))`` of a kernel section; hyperparameters are set from the data
+    by :meth:`~flatgp_torch.ControlAffineGP.initialise_from_data`.
+
+    ``min_lengthscale`` becomes a ``GreaterThan`` constraint of the lengthscales,
+    ``max_outputscale`` an ``Interval`` constraint of the outputscale,
+    :math:`\sigma^2 \in (\sigma^2_{\text{lower}}, \sigma^2_{\max})` with the library's lower bound
+    :data:`~flatgp_torch.gp.defaults.OUTPUTSCALE_LOWER_BOUND`.
+    """
     import gpytorch
-    from gpytorch.constraints import GreaterThan
+    from gpytorch.constraints import GreaterThan, Interval
 
     options: dict[str, Any] = {"ard_num_dims": n if spec.ard else None}
     if spec.min_lengthscale is not None:
@@ -49,7 +56,10 @@ def block_kernel(spec: KernelConfig, n: int) -> Any:
         base = gpytorch.kernels.RBFKernel(**options)
     else:
         base = gpytorch.kernels.MaternKernel(nu=spec.nu, **options)
-    return gpytorch.kernels.ScaleKernel(base)
+    if spec.max_outputscale is None:
+        return gpytorch.kernels.ScaleKernel(base)
+    bound = Interval(OUTPUTSCALE_LOWER_BOUND, spec.max_outputscale)
+    return gpytorch.kernels.ScaleKernel(base, outputscale_constraint=bound)
 
 
 def fit_forward(components: Components, data: TrainingData) -> tuple[Any, Any]:

@@ -260,3 +260,28 @@ def test_the_size_limits_of_fit_and_export_are_the_one_shared_default() -> None:
     for function in (fit_gp, export_posterior):
         default = inspect.signature(function).parameters["max_cholesky_size"].default
         assert default is MAX_CHOLESKY_SIZE, function.__name__
+
+
+def test_a_max_outputscale_bounds_the_fitted_beta_outputscale() -> None:
+    r"""``max_outputscale`` of the config's beta block (an ``Interval`` constraint): the fitted
+    :math:`\sigma_\beta^2` of every restart stays below it, read from the trained model, where
+    the same data unbounded fit a larger one."""
+    from flatgp_torch.config import KernelConfig
+    from flatgp_torch.pipelines.gp_fits import block_kernel
+
+    x, y = control_affine_data(60, seed=24)
+    bound = 0.1
+
+    def fitted_beta_outputscale(spec: KernelConfig) -> float:
+        model = ControlAffineGP(x, y, beta_kernel=block_kernel(spec, 2))
+        model.initialise_from_data()
+        model, record = fit_gp(model, iterations=50, lr=1.0, optimizer="lbfgs", restarts=3,
+                               progress=False)  # fmt: skip
+        assert np.isfinite(record.final_loss).all()
+        return model.covar_module.beta_kernel_for(0).outputscale.item()
+
+    assert fitted_beta_outputscale(KernelConfig()) > 2 * bound
+    bounded = fitted_beta_outputscale(KernelConfig(max_outputscale=bound))
+    # gpytorch stores constraint bounds in the default dtype (float32): compare to 1e-7
+    assert OUTPUTSCALE_LOWER_BOUND < bounded <= bound * (1 + 1e-7)
+    assert bounded == pytest.approx(bound, rel=1e-2)  # the bound binds

@@ -118,3 +118,14 @@ def test_initialise_from_data_tightens_positive_constraints_and_keeps_stricter_o
     np.testing.assert_allclose(
         alpha.base_kernel.lengthscale.detach().numpy()[0], x[:, :2].numpy().std(axis=0, ddof=1)
     )
+
+
+def test_a_value_above_the_midpoint_of_an_interval_starts_at_the_midpoint() -> None:
+    x, y = control_affine_data(30, seed=25)
+    upper = 1e-2  # far below the data-driven beta outputscale
+    beta = ScaleKernel(RBFKernel(ard_num_dims=2), outputscale_constraint=Interval(1e-6, upper))
+    model = ControlAffineGP(x, y, beta_kernel=beta.to(DTYPE))
+    model.initialise_from_data()
+    expected = (OUTPUTSCALE_LOWER_BOUND + upper) / 2
+    assert model.covar_module.beta_kernel_for(0).outputscale.item() == pytest.approx(expected)
+    assert torch.isfinite(beta.raw_outputscale).all()

@@ -63,3 +63,19 @@ def test_a_batch_of_restarts_stacks_parameters_and_training_data() -> None:
             np.testing.assert_array_equal(parameter[i].detach(), initialisations[i][name])
     single = restart_batch(model, initialisations[1:2])
     assert single.train_inputs[0].shape == (20, 3)
+
+
+def test_perturbed_outputscales_stay_below_an_upper_bound() -> None:
+    x, y = control_affine_data(30, seed=3)
+    model = ControlAffineGP(x, y)
+    beta = model.covar_module.beta_kernel_for(0)
+    beta.register_constraint("raw_outputscale", Interval(1e-6, 2.0))
+    beta.outputscale = torch.tensor(1.5, dtype=torch.float64)
+    name = "covar_module.beta_kernels.0.raw_outputscale"
+    values = torch.stack(
+        [
+            beta.raw_outputscale_constraint.transform(init[name])
+            for init in restart_initialisations(model, 50, seed=4)
+        ]
+    )
+    assert torch.isfinite(values).all() and (values < 2.0).all() and values.max() > 1.99
