@@ -41,11 +41,13 @@ PAPER = {
 #: The paper's 5 s of training data (the rest of training.duration is the held-out block).
 PAPER_TRAINING_SECONDS = 5.0
 PAPER_FILTER = {"rho": 625.0, "beta_half": 2.0}
-#: The documented deviations of the drag-3 config: the authors' plant and a feasible reference.
+#: The documented deviations of the drag-3 config: the authors' plant, a feasible reference and a
+#: bounded beta outputscale.
 DRAG3_DEVIATIONS = {
     "system.true_params.drag": 3.0,
     "training.reference.amplitude": 0.5,
     "training.reference.omega": 0.8,
+    "gp.beta_kernel.max_outputscale": 400.0,  # training seed 4's wrong-sign gain (experiments.md)
 }
 
 
