@@ -47,6 +47,7 @@ __all__ = [
     "KernelConfig",
     "LqrConfig",
     "OutputConfig",
+    "OutputscalePriorConfig",
     "ReferenceConfig",
     "ScenarioConfig",
     "SensorConfig",
@@ -175,6 +176,26 @@ def _check_below_nyquist(key: str, omega: float, control_dt: float) -> None:
 
 
 @dataclass(frozen=True)
+class OutputscalePriorConfig:
+    r"""A prior on the prior std :math:`\sigma = \sqrt{\sigma^2}` of a kernel block (its
+    outputscale :math:`\sigma^2`), with ``scale`` :math:`s` in the units of the block's function.
+
+    ``half_normal``: :math:`p(\sigma) = \frac{2}{\sqrt{2\pi} s} e^{-\sigma^2 / (2 s^2)}`, so the
+    fit's objective loses :math:`\sigma^2 / (2 s^2)` nats: linear in the outputscale, about
+    nothing below :math:`s^2`. ``half_cauchy``: :math:`p(\sigma) = \frac{2}{\pi s (1 +
+    \sigma^2 / s^2)}`, a loss of :math:`\log(1 + \sigma^2 / s^2)` nats, about
+    :math:`2 \log(\sigma / s)` for :math:`\sigma \gg s` (heavier tails). The hyperparameters are
+    then a MAP-II estimate, :math:`\max_\theta \log p(y \mid X, \theta) + \log p(\sigma)`, the
+    outputscale keeps its ``Positive`` (softplus) constraint. For the :math:`\beta` block with the
+    nominal mean the function is the input-gain residual :math:`\beta(z) - \hat\beta(z)`, so
+    :math:`s` states how well the nominal gain is known, in the gain's units.
+    """
+
+    scale: float = field(metadata=POSITIVE)
+    kind: Literal["half_normal", "half_cauchy"] = "half_normal"
+
+
+@dataclass(frozen=True)
 class KernelConfig:
     r"""One block of the control-affine kernel (10): ``ScaleKernel(RBF | Matern(nu))``.
 
@@ -190,6 +211,9 @@ class KernelConfig:
     \mathcal N(0, \sigma^2)`, so :math:`\sigma_{\max}` states how well the nominal input gain
     is known: the fit can no longer explain the data by a gain residual of many
     :math:`\sigma_{\max}` (e.g. one that flips the gain's sign) at no cost in prior probability.
+
+    ``outputscale_prior`` (:class:`OutputscalePriorConfig`; ``null``: none, a maximum-likelihood
+    fit) states the same softly: a prior density on :math:`\sigma` instead of a hard bound.
     """
 
     kind: Literal["rbf", "matern"] = "rbf"
@@ -197,6 +221,7 @@ class KernelConfig:
     ard: bool = True
     min_lengthscale: float | None = field(default=None, metadata=POSITIVE)
     max_outputscale: float | None = field(default=None, metadata=POSITIVE)
+    outputscale_prior: OutputscalePriorConfig | None = None
 
     def __post_init__(self) -> None:
         if self.max_outputscale is not None and self.max_outputscale <= OUTPUTSCALE_LOWER_BOUND:

@@ -149,6 +149,23 @@ def test_paper_config_states_the_paper_values() -> None:
             {"gp": {"alpha_kernel": {"max_outputscale": "tight"}}},
             "gp.alpha_kernel.max_outputscale: expected a finite number, got 'tight' (str)",
         ),
+        (
+            {"gp": {"beta_kernel": {"outputscale_prior": {"kind": "half_normal"}}}},
+            "gp.beta_kernel.outputscale_prior: missing required key(s) ['scale']",
+        ),
+        (
+            {"gp": {"beta_kernel": {"outputscale_prior": {"scale": 0}}}},
+            "gp.beta_kernel.outputscale_prior.scale: must be > 0, got 0",
+        ),
+        (
+            {"gp": {"alpha_kernel": {"outputscale_prior": {"scale": 1, "kind": "log_normal"}}}},
+            "gp.alpha_kernel.outputscale_prior.kind: expected one of ['half_normal', 'half_cauchy'],"
+            " got 'log_normal'",
+        ),
+        (
+            {"gp": {"beta_kernel": {"outputscale_prior": 20}}},
+            "gp.beta_kernel.outputscale_prior: expected a mapping, got 20 (int)",
+        ),
         ({"gp": [1]}, "gp: expected a mapping, got [1] (list)"),
         (
             {"lqr": {"Q": [1, -1, 1]}},
@@ -308,6 +325,19 @@ def test_max_outputscale_defaults_to_unbounded_and_is_overridable() -> None:
     config = cfg.from_dict(cfg.apply_overrides({}, ["gp.beta_kernel.max_outputscale=100"]))
     assert config.gp.beta_kernel.max_outputscale == 100.0
     assert config.gp.alpha_kernel.max_outputscale is None
+
+
+def test_outputscale_prior_defaults_to_none_and_is_overridable() -> None:
+    assert cfg.from_dict({}).gp.beta_kernel.outputscale_prior is None
+    override = "gp.beta_kernel.outputscale_prior={kind: half_cauchy, scale: 20}"
+    config = cfg.from_dict(cfg.apply_overrides({}, [override]))
+    assert config.gp.beta_kernel.outputscale_prior == cfg.OutputscalePriorConfig(
+        20.0, "half_cauchy"
+    )
+    assert cfg.from_dict(
+        {"gp": {"beta_kernel": {"outputscale_prior": {"scale": 5}}}}
+    ).gp.beta_kernel.outputscale_prior == cfg.OutputscalePriorConfig(5.0, "half_normal")
+    assert config.gp.alpha_kernel.outputscale_prior is None
 
 
 def test_min_lengthscale_defaults_to_the_library_bound_and_is_overridable() -> None:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import ConfigError, GpConfig, KernelConfig
+from flatgp_torch.config import ConfigError, GpConfig, KernelConfig, OutputscalePriorConfig
 from flatgp_torch.data import TrainingData
 from flatgp_torch.gp.defaults import OUTPUTSCALE_LOWER_BOUND
 from flatgp_torch.pipelines.components import Components
@@ -44,7 +44,9 @@ def block_kernel(spec: KernelConfig, n: int) -> Any:
     ``min_lengthscale`` becomes a ``GreaterThan`` constraint of the lengthscales,
     ``max_outputscale`` an ``Interval`` constraint of the outputscale,
     :math:`\sigma^2 \in (\sigma^2_{\text{lower}}, \sigma^2_{\max})` with the library's lower bound
-    :data:`~flatgp_torch.gp.defaults.OUTPUTSCALE_LOWER_BOUND`.
+    :data:`~flatgp_torch.gp.defaults.OUTPUTSCALE_LOWER_BOUND`, ``outputscale_prior`` the
+    ScaleKernel's ``outputscale_prior`` (:func:`_outputscale_prior`), whose log density the
+    fit's objective adds (:mod:`~flatgp_torch.gp.objectives`).
     """
     import gpytorch
     from gpytorch.constraints import GreaterThan, Interval
@@ -56,10 +58,25 @@ def block_kernel(spec: KernelConfig, n: int) -> Any:
         base = gpytorch.kernels.RBFKernel(**options)
     else:
         base = gpytorch.kernels.MaternKernel(nu=spec.nu, **options)
-    if spec.max_outputscale is None:
-        return gpytorch.kernels.ScaleKernel(base)
-    bound = Interval(OUTPUTSCALE_LOWER_BOUND, spec.max_outputscale)
-    return gpytorch.kernels.ScaleKernel(base, outputscale_constraint=bound)
+    scale: dict[str, Any] = {}
+    if spec.max_outputscale is not None:
+        bound = Interval(OUTPUTSCALE_LOWER_BOUND, spec.max_outputscale)
+        scale["outputscale_constraint"] = bound
+    if spec.outputscale_prior is not None:
+        scale["outputscale_prior"] = _outputscale_prior(spec.outputscale_prior)
+    return gpytorch.kernels.ScaleKernel(base, **scale)
+
+
+def _outputscale_prior(spec: OutputscalePriorConfig) -> Any:
+    r"""The gpytorch prior of ``spec`` on the outputscale :math:`\sigma^2`: a ``HalfNormalPrior``
+    or ``HalfCauchyPrior`` of scale :math:`s` on :math:`\sigma = \sqrt{\sigma^2}` (its
+    ``transform``), so its ``log_prob`` is :math:`\log p(\sigma)` of
+    :class:`~flatgp_torch.config.OutputscalePriorConfig`."""
+    import torch
+    from gpytorch.priors import HalfCauchyPrior, HalfNormalPrior
+
+    prior = HalfNormalPrior if spec.kind == "half_normal" else HalfCauchyPrior
+    return prior(torch.tensor(spec.scale, dtype=torch.float64), transform=torch.sqrt)
 
 
 def fit_forward(components: Components, data: TrainingData) -> tuple[Any, Any]:

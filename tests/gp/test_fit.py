@@ -285,3 +285,42 @@ def test_a_max_outputscale_bounds_the_fitted_beta_outputscale() -> None:
     # gpytorch stores constraint bounds in the default dtype (float32): compare to 1e-7
     assert OUTPUTSCALE_LOWER_BOUND < bounded <= bound * (1 + 1e-7)
     assert bounded == pytest.approx(bound, rel=1e-2)  # the bound binds
+
+
+@pytest.mark.parametrize(
+    ("kind", "negative_log_density"),
+    [
+        ("half_normal", lambda v, s: v / (2 * s**2) + np.log(s * np.sqrt(np.pi / 2))),
+        ("half_cauchy", lambda v, s: np.log1p(v / s**2) + np.log(np.pi * s / 2)),
+    ],
+)
+def test_an_outputscale_prior_adds_its_negative_log_density_of_the_std_to_the_loss(
+    kind: str, negative_log_density
+) -> None:
+    r"""``outputscale_prior`` of the config's beta block: the fit's loss is the negative log
+    marginal likelihood plus :math:`-\log p(\sigma_\beta) / N` at :math:`\sigma_\beta =
+    \sqrt{\sigma^2_\beta}` (the density of :class:`~flatgp_torch.config.OutputscalePriorConfig`),
+    so the best restart is chosen by the MAP-II objective; a tight prior shrinks the fitted
+    outputscale, which keeps its softplus (``Positive``) constraint."""
+    from flatgp_torch.config import KernelConfig, OutputscalePriorConfig
+    from flatgp_torch.pipelines.gp_fits import block_kernel
+
+    x, y = control_affine_data(60, seed=24)
+    scale = 0.1
+
+    def fitted(spec: KernelConfig) -> tuple[ControlAffineGP, FitRecord]:
+        model = ControlAffineGP(x, y, beta_kernel=block_kernel(spec, 2))
+        model.initialise_from_data()
+        return fit_gp(model, iterations=50, lr=1.0, optimizer="lbfgs", restarts=3, progress=False)
+
+    free, _ = fitted(KernelConfig())
+    spec = KernelConfig(outputscale_prior=OutputscalePriorConfig(scale, kind))
+    model, record = fitted(spec)
+    beta = model.covar_module.beta_kernel_for(0)
+    assert type(beta.raw_outputscale_constraint) is GreaterThan
+    variance = beta.outputscale.item()
+    assert variance < 0.7 * free.covar_module.beta_kernel_for(0).outputscale.item()
+    expected = numpy_negative_mll(x.numpy(), y.numpy(), hyperparameters(model))
+    expected += negative_log_density(variance, scale) / len(y)
+    assert record.final_loss[record.best] == pytest.approx(expected, rel=1e-9)
+    assert record.best == int(np.argmin(record.final_loss))
