@@ -3,9 +3,9 @@
 # and 35 deg (omega 0.9) of pitch, so the +-15 deg bound of Figure 2 (b) binds. The paper's
 # training reference (t sin t, A = 1) is infeasible for this plant (|sin theta| = |y'' + 3 y'| / 10
 # reaches 1.17), so it is replaced by A = 0.5, omega = 0.8 (|sin theta| <= 0.58 over 6.25 s;
-# tests/pipelines/test_paper_parameters.py checks it). The beta block's outputscale is bounded by 400
-# (the nominal input gain 46.7 known to within a prior std of 20: docs/experiments.md, "drag-3 seed 4's
-# input gain"). Everything else is configs/quadrotor_1d.yaml.
+# tests/pipelines/test_paper_parameters.py checks it). The beta block's prior std has a half-Cauchy
+# prior of scale 20 (the nominal input gain 46.7 known to about 20: docs/experiments.md, "drag-3 seed
+# 4's input gain"). Everything else is configs/quadrotor_1d.yaml.
 # Train:    python train.py configs/quadrotor_1d_drag3.yaml
 # Evaluate: python evaluate.py configs/quadrotor_1d_drag3.yaml
 system:
@@ -35,7 +35,7 @@ training:
   targets: [ekf, exact]                    # posteriors: EKF estimates (main), simulator truth (paper)
 gp:
   alpha_kernel: {kind: rbf, ard: true, min_lengthscale: 0.5}  # k_alpha of kernel (10): ScaleKernel(RBF(ARD)); l >= 0.5 (experiments.md)
-  beta_kernel: {kind: rbf, ard: true, max_outputscale: 400.0}  # k_beta of kernel (10); gain residual prior std <= 20 (deviation, experiments.md)
+  beta_kernel: {kind: rbf, ard: true, outputscale_prior: {kind: half_cauchy, scale: 20.0}}  # k_beta of kernel (10); gain residual std ~ HalfCauchy(20) (deviation, experiments.md)
   nominal_mean: true                       # prior mean alpha_hat + beta_hat u: the GP learns the residual
   iterations: 100                          # optimiser steps of the marginal-likelihood fit
   lr: 1.0                                  # L-BFGS step length

@@ -173,7 +173,8 @@ _TRACE_POINTS = 50
 def fit_summary(record: Any, sparse: bool = False) -> dict[str, Any]:
     """Final marginal log-likelihood per data point of every restart (a sparse GP: its ELBO per
     data point, and the best restart's minibatch ELBO trace, at most ``_TRACE_POINTS`` steps evenly
-    spaced), and fit bookkeeping."""
+    spaced), and fit bookkeeping. With a kernel block's ``outputscale_prior`` it is the objective
+    the fit maximised and the restart was chosen by, the MAP-II one: plus the log prior / N."""
     fit = {
         f"final_{'elbo' if sparse else 'mll'}_per_point": (-np.asarray(record.final_loss)).tolist(),
         "best_restart": int(record.best),

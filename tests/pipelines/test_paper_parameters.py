@@ -42,12 +42,13 @@ PAPER = {
 PAPER_TRAINING_SECONDS = 5.0
 PAPER_FILTER = {"rho": 625.0, "beta_half": 2.0}
 #: The documented deviations of the drag-3 config: the authors' plant, a feasible reference and a
-#: bounded beta outputscale.
+#: prior on the beta block's prior std (the input-gain residual's).
 DRAG3_DEVIATIONS = {
     "system.true_params.drag": 3.0,
     "training.reference.amplitude": 0.5,
     "training.reference.omega": 0.8,
-    "gp.beta_kernel.max_outputscale": 400.0,  # training seed 4's wrong-sign gain (experiments.md)
+    # training seed 4's wrong-sign gain (experiments.md)
+    "gp.beta_kernel.outputscale_prior": {"scale": 20.0, "kind": "half_cauchy"},
 }
 
 
