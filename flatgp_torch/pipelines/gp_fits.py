@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from flatgp_torch.config import ConfigError, GpConfig, KernelConfig
+from flatgp_torch.config import ConfigError, GpConfig, KernelConfig, OutputscalePriorConfig
 from flatgp_torch.data import TrainingData
+from flatgp_torch.gp.defaults import OUTPUTSCALE_LOWER_BOUND
 from flatgp_torch.pipelines.components import Components
 
 __all__ = [
@@ -37,10 +38,18 @@ __all__ = [
 
 
 def block_kernel(spec: KernelConfig, n: int) -> Any:
-    """``ScaleKernel(RBF | Matern(nu))`` of a kernel section; hyperparameters are set from the data
-    by :meth:`~flatgp_torch.ControlAffineGP.initialise_from_data`."""
+    r"""``ScaleKernel(RBF | Matern(nu))`` of a kernel section; hyperparameters are set from the data
+    by :meth:`~flatgp_torch.ControlAffineGP.initialise_from_data`.
+
+    ``min_lengthscale`` becomes a ``GreaterThan`` constraint of the lengthscales,
+    ``max_outputscale`` an ``Interval`` constraint of the outputscale,
+    :math:`\sigma^2 \in (\sigma^2_{\text{lower}}, \sigma^2_{\max})` with the library's lower bound
+    :data:`~flatgp_torch.gp.defaults.OUTPUTSCALE_LOWER_BOUND`, ``outputscale_prior`` the
+    ScaleKernel's ``outputscale_prior`` (:func:`_outputscale_prior`), whose log density the
+    fit's objective adds (:mod:`~flatgp_torch.gp.objectives`).
+    """
     import gpytorch
-    from gpytorch.constraints import GreaterThan
+    from gpytorch.constraints import GreaterThan, Interval
 
     options: dict[str, Any] = {"ard_num_dims": n if spec.ard else None}
     if spec.min_lengthscale is not None:
@@ -49,7 +58,25 @@ def block_kernel(spec: KernelConfig, n: int) -> Any:
         base = gpytorch.kernels.RBFKernel(**options)
     else:
         base = gpytorch.kernels.MaternKernel(nu=spec.nu, **options)
-    return gpytorch.kernels.ScaleKernel(base)
+    scale: dict[str, Any] = {}
+    if spec.max_outputscale is not None:
+        bound = Interval(OUTPUTSCALE_LOWER_BOUND, spec.max_outputscale)
+        scale["outputscale_constraint"] = bound
+    if spec.outputscale_prior is not None:
+        scale["outputscale_prior"] = _outputscale_prior(spec.outputscale_prior)
+    return gpytorch.kernels.ScaleKernel(base, **scale)
+
+
+def _outputscale_prior(spec: OutputscalePriorConfig) -> Any:
+    r"""The gpytorch prior of ``spec`` on the outputscale :math:`\sigma^2`: a ``HalfNormalPrior``
+    or ``HalfCauchyPrior`` of scale :math:`s` on :math:`\sigma = \sqrt{\sigma^2}` (its
+    ``transform``), so its ``log_prob`` is :math:`\log p(\sigma)` of
+    :class:`~flatgp_torch.config.OutputscalePriorConfig`."""
+    import torch
+    from gpytorch.priors import HalfCauchyPrior, HalfNormalPrior
+
+    prior = HalfNormalPrior if spec.kind == "half_normal" else HalfCauchyPrior
+    return prior(torch.tensor(spec.scale, dtype=torch.float64), transform=torch.sqrt)
 
 
 def fit_forward(components: Components, data: TrainingData) -> tuple[Any, Any]:
@@ -146,7 +173,8 @@ _TRACE_POINTS = 50
 def fit_summary(record: Any, sparse: bool = False) -> dict[str, Any]:
     """Final marginal log-likelihood per data point of every restart (a sparse GP: its ELBO per
     data point, and the best restart's minibatch ELBO trace, at most ``_TRACE_POINTS`` steps evenly
-    spaced), and fit bookkeeping."""
+    spaced), and fit bookkeeping. With a kernel block's ``outputscale_prior`` it is the objective
+    the fit maximised and the restart was chosen by, the MAP-II one: plus the log prior / N."""
     fit = {
         f"final_{'elbo' if sparse else 'mll'}_per_point": (-np.asarray(record.final_loss)).tolist(),
         "best_restart": int(record.best),
