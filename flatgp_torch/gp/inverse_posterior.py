@@ -48,7 +48,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
-from scipy.linalg.blas import dtrmv
+
+from flatgp_torch.gp.variance_factor import lower_triangular_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -149,20 +150,13 @@ class InversePosterior:
         return self._scaled_inputs.shape[0]
 
     def _whitened(self, rows: FloatArray) -> FloatArray:
-        r""":math:`L^{-1}` times each row of ``rows (R, N)``, C-ordered (overwritten when ``R = 2``).
-
-        The two rows of one query are each one BLAS ``dtrmv`` with the triangle of
-        :math:`L^{-1}` (Fortran order: the transpose of the C-ordered :math:`L^{-\top}`), which
-        packs nothing, where the dense ``(2, N) @ (N, N)`` product packs the whole factor
-        (the forward posterior's single query: 18 against 36 us at ``N = 250``); a batch is one
-        GEMM.
-        """
+        r""":math:`L^{-1}` times each row of ``rows (R, N)``, C-ordered: for the two rows of one
+        query :func:`~flatgp_torch.gp.variance_factor.lower_triangular_rows` (overwriting them)
+        with :math:`L^{-1}` in Fortran order, the transpose of the C-ordered :math:`L^{-\top}`;
+        for a batch one GEMM."""
         if rows.shape[0] != 2:
             return rows @ self._inverse_factor_t
-        inverse_factor = self._inverse_factor_t.T
-        for j, row in enumerate(rows):  # in place for a contiguous row; assigned in any case
-            rows[j] = dtrmv(inverse_factor, row, lower=1, overwrite_x=1)
-        return rows
+        return lower_triangular_rows(self._inverse_factor_t.T, rows)
 
     def predict(self, z: ArrayLike, v: ArrayLike) -> InversePrediction:
         r"""Mean, variance and :math:`v`-derivative of :math:`g` at ``z`` ``(n,)`` / ``(B, n)``, ``v`` ``()`` / ``(B,)``.

@@ -43,7 +43,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.blas import dtrmv
 from scipy.linalg.lapack import dpotrf
 
 from flatgp_torch._psd import project_psd
@@ -58,6 +57,7 @@ from flatgp_torch.gp.posterior import (
     posterior_from_contents,
 )
 from flatgp_torch.gp.posterior_file import PosteriorFileError, decode_posterior, read_payload
+from flatgp_torch.gp.variance_factor import lower_triangular_rows
 
 __all__ = ["MultiOutputPosterior", "load_posterior"]
 
@@ -114,8 +114,7 @@ class _StackedQuery:
         c = np.matmul(rows, self._weights)[:, :, 0]
         c += self._mean_offset
         for inverse_factor, output_rows in zip(self._inverse_factors, rows, strict=True):
-            for row in output_rows:  # row <- L^{-1} row, in place (a contiguous row of rows)
-                dtrmv(inverse_factor, row, lower=1, overwrite_x=1)
+            lower_triangular_rows(inverse_factor, output_rows)  # in place: rows <- L^{-1} rows
         if self._prior_means:
             components = z.tolist()
             for i, prior_mean in self._prior_means:

@@ -49,7 +49,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.blas import dtrmm, dtrmv
+from scipy.linalg.blas import dtrmm
 
 from flatgp_torch._array import SCALAR_MATH
 from flatgp_torch._psd import project_psd, project_psd_2x2
@@ -66,7 +66,11 @@ from flatgp_torch.gp.prior_mean import (
     resolve_prior_mean,
     single_query_prior_mean,
 )
-from flatgp_torch.gp.variance_factor import exact_variance_factor, sparse_variance_factor
+from flatgp_torch.gp.variance_factor import (
+    exact_variance_factor,
+    lower_triangular_rows,
+    sparse_variance_factor,
+)
 
 __all__ = [
     "AffinePosterior",
@@ -337,19 +341,12 @@ class AffinePosterior:
         return dtrmm(1.0, factor, rows.T, lower=1).T
 
     def _factor_product_one(self, rows: FloatArray) -> FloatArray:
-        r""":meth:`_factor_product` of one query's ``rows (m + 1, N)``, which it overwrites.
-
-        A triangular factor (the exact posterior's :math:`L^{-1}`) multiplies each row by one
-        BLAS ``dtrmv``: it reads only the triangle and packs nothing, where the dense
-        ``(m + 1, N) @ (N, N)`` product packs the factor, zeros included (``m = 1``, one
-        thread: 18 against 36 us at ``N = 250``, 62 against 160 at 500; equal at 100).
-        """
+        r""":meth:`_factor_product` of one query's ``rows (m + 1, N)``, which it overwrites for a
+        triangular factor (the exact posterior's :math:`L^{-1}`:
+        :func:`~flatgp_torch.gp.variance_factor.lower_triangular_rows`)."""
         if not self._variance.triangular:
             return self._factor_product(rows)
-        factor = self._variance.matrix
-        for j, row in enumerate(rows):  # in place for a contiguous row; assigned in any case
-            rows[j] = dtrmv(factor, row, lower=1, overwrite_x=1)
-        return rows
+        return lower_triangular_rows(self._variance.matrix, rows)
 
     def _mean_coefficients(self, rows: FloatArray, queries: FloatArray) -> FloatArray:
         """``c (B, m + 1)`` from the kernel vectors ``rows ((m + 1) B, N)`` of ``queries (B, n)``."""
