@@ -259,14 +259,20 @@ class AffinePosterior:
         queries = self._as_queries(z)
         if queries.ndim == 1:
             return AffineForm._make(self._affine_form_one(queries, queries.tolist()))
-        bytes_per_row = 8 * (self._m + 1) * self.num_train
-        rows = max(_BATCH_CHUNK_MIN_ROWS, _BATCH_CHUNK_BYTES // bytes_per_row)
+        rows = self._chunk_rows()
         parts = [
             self._affine_form_rows(queries[start : start + rows])
             for start in range(0, queries.shape[0], rows)
         ]
         c, sigma = zip(*parts, strict=True)
         return AffineForm(np.concatenate(c), np.concatenate(sigma))
+
+    def _chunk_rows(self) -> int:
+        """Queries per chunk of a batch: its ``(m + 1, B, N)`` temporaries of about
+        ``_BATCH_CHUNK_BYTES``."""
+        return max(
+            _BATCH_CHUNK_MIN_ROWS, _BATCH_CHUNK_BYTES // (8 * (self._m + 1) * self.num_train)
+        )
 
     def gammas(self, z: ArrayLike) -> FloatArray:
         r"""The paper's :math:`(\gamma_1, \dots, \gamma_5) = (c_0, c_1, \Sigma_{00}, 2\Sigma_{01}, \Sigma_{11})`.
@@ -291,7 +297,6 @@ class AffinePosterior:
             or ``(B,)``.
         :returns: ``mean`` and ``var`` of the broadcast batch shape (``()`` for one query).
         """
-        c, sigma = self.affine_form(z)
         u_arr = np.asarray(u, dtype=np.float64)
         if self._m == 1 and (u_arr.ndim == 0 or (u_arr.ndim == 1 and u_arr.shape != (1,))):
             u_arr = u_arr[..., None]
@@ -300,9 +305,50 @@ class AffinePosterior:
                 f"u must have a trailing axis of length m={self._m}, got shape {np.shape(u)}"
             )
         u_bar = np.concatenate([np.ones((*u_arr.shape[:-1], 1)), u_arr], axis=-1)
-        mean = np.einsum("...i,...i->...", c, u_bar)
-        var = np.einsum("...i,...ij,...j->...", u_bar, sigma, u_bar)
+        queries = self._as_queries(z)
+        if queries.ndim == 2 and u_bar.ndim <= 2:  # one input per query: the direct products
+            u_rows = np.broadcast_to(u_bar, (queries.shape[0], self._m + 1))
+            step = self._chunk_rows()
+            parts = [
+                self._predict_rows(queries[start : start + step], u_rows[start : start + step])
+                for start in range(0, queries.shape[0], step)
+            ]
+            mean, var = (np.concatenate(part) for part in zip(*parts, strict=True))
+        else:  # e.g. many inputs at one state: through the affine form
+            c, sigma = self.affine_form(queries)
+            mean = np.einsum("...i,...i->...", c, u_bar)
+            var = np.einsum("...i,...ij,...j->...", u_bar, sigma, u_bar)
         return mean, np.maximum(var, 0.0)
+
+    def _predict_rows(
+        self, queries: FloatArray, u_bar: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        r"""Mean and (unclipped) variance at ``queries (B, n)`` and ``u_bar = [1, u] (B, m + 1)``.
+
+        The variance is linear in the kernel vectors, so it needs one factor product of the
+        combined vector :math:`k = \sum_i \bar u_i k_i` per query instead of :math:`m + 1`:
+
+        .. math::
+
+            \sigma^2 = \bar u^\top \Sigma_{prior} \bar u - \lVert V_- k \rVert^2
+            + \lVert V_+ k \rVert^2 \quad (\text{exact: } V_- = L^{-1},\ V_+ = 0),
+
+        the quadratic form of :meth:`affine_form`'s :math:`\Sigma` before its PSD projection.
+        """
+        batch, width = queries.shape[0], self._m + 1
+        rows = self._kernel_vectors(queries)  # (m + 1, B, N)
+        c = self._mean_coefficients(rows.reshape(width * batch, self.num_train), queries)
+        mean = np.einsum("bi,bi->b", c, u_bar)
+        combined = rows[0] * u_bar[:, :1]
+        for i in range(1, width):
+            combined += rows[i] * u_bar[:, i : i + 1]
+        w = self._factor_product(combined)
+        split = self._variance.num_negative
+        explained = np.einsum("bn,bn->b", w[:, :split], w[:, :split])
+        if split < self.num_train:
+            explained -= np.einsum("bn,bn->b", w[:, split:], w[:, split:])
+        prior = np.einsum("bi,ij,bj->b", u_bar, self._prior_covariance, u_bar)
+        return mean, prior - explained
 
     def _as_queries(self, z: ArrayLike) -> FloatArray:
         queries = np.asarray(z, dtype=np.float64)

@@ -46,6 +46,7 @@ from flatgp_torch.report.results import (
     STATE_FEEDBACK,
     Bounds,
     Scenario,
+    ValidatedRows,
     check_bounds,
     validate_rows,
 )
@@ -420,7 +421,7 @@ def write_report(
     if isinstance(calibration, Mapping):
         lines += calibration_section(calibration, figures_dir)
     lines += bound_coverage_section(context.get("bound_coverage") or [])
-    headline = [row for row in clean if row["sweep"] in (None, clean[0]["sweep"])]
+    headline = ValidatedRows(row for row in clean if row["sweep"] in (None, clean[0]["sweep"]))
     if len(headline) < len(clean):
         point = ", ".join(f"{k} = {v}" for k, v in clean[0]["sweep"].items())
         lines += [f"The tables below are those of the first sweep point ({point}); the sweep "
@@ -429,13 +430,14 @@ def write_report(
     input_unit = _input_unit(context)
     lines += seed_count_note(headline)
     settings = [f for f in STATE_FEEDBACK if any(row["state_feedback"] == f for row in headline)]
+    measured = {f: claims(headline, f, input_unit) for f in settings}
     lines += [
         "## The paper's claims: verdicts",
         "",
         f"How to read this: every number is computed from the cells of the tables below (each "
         f"the mean over {unit}); a verdict's reason states the comparison it rests on.",
         "",
-        *verdict_table({f"{f} feedback": claims(headline, f, input_unit) for f in settings}),
+        *verdict_table({f"{f} feedback": measured[f] for f in settings}),
     ]
     tables = error_tables(headline)
     for feedback in STATE_FEEDBACK:
@@ -446,7 +448,7 @@ def write_report(
             if table.state_feedback == feedback:
                 lines += _error_section(table, figures_dir, unit, input_unit)
         lines += _time_section(time_summaries(headline, feedback), feedback, figures_dir)
-        lines += _claims_section(claims(headline, feedback, input_unit))
+        lines += _claims_section(measured[feedback])
         lines += guarantee_section(guarantee_summaries(headline, feedback))
         lines += _trace_section(
             [

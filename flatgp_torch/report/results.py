@@ -40,6 +40,7 @@ __all__ = [
     "ChannelBounds",
     "ResultRow",
     "Scenario",
+    "ValidatedRows",
     "check_bounds",
     "make_row",
     "parse_rows",
@@ -227,9 +228,18 @@ def parse_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[ResultR
     return parsed
 
 
+class ValidatedRows(list):  # type: ignore[type-arg]
+    """The list :func:`validate_rows` returns: rows already checked, which it passes through
+    unchanged (the report validates its rows once, not in every table and claim it builds).
+    Its rows are the dicts it was made with; change one and this is no longer a validation."""
+
+
 def validate_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[dict[str, object]]:
-    """:func:`parse_rows` as plain-Python dicts with keys in :data:`ROW_KEYS` order."""
-    return [to_data(row) for row in parse_rows(rows)]
+    """:func:`parse_rows` as plain-Python dicts with keys in :data:`ROW_KEYS` order (a
+    :class:`ValidatedRows`, returned as it is when passed again)."""
+    if type(rows) is ValidatedRows:
+        return rows
+    return ValidatedRows(to_data(row) for row in parse_rows(rows))
 
 
 def _csv_cell(value: object) -> str:

@@ -124,6 +124,27 @@ def exported(tmp_path) -> Path:
     return export_posterior(make_model(np.random.default_rng(5), N=30), tmp_path / "p.safetensors")
 
 
+@pytest.mark.parametrize("m", [1, 2])
+def test_predict_of_several_chunks_matches_gpytorch(m, tmp_path):
+    """``predict`` of one input per query (one factor product of the combined kernel vector per
+    query), over more queries than one chunk holds, against gpytorch; and against the quadratic
+    form of the affine form at each query."""
+    rng = np.random.default_rng(40 + m)
+    model = make_model(rng, m=m, N=30, mean=ConstantMean())
+    posterior = load_posterior(export_posterior(model, tmp_path / "p.safetensors"))
+    batch = 2 * posterior._chunk_rows() + 17
+    z, u = rng.uniform(-2.5, 2.5, (batch, 2)), rng.uniform(-2, 2, (batch, m))
+    mean_ref, var_ref = gpytorch_predict(model, z, u)
+    mean, var = posterior.predict(z, u)
+    np.testing.assert_allclose(mean, mean_ref, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(var, var_ref, rtol=1e-8, atol=1e-10)
+    c, sigma = posterior.affine_form(z)
+    u_bar = np.concatenate([np.ones((batch, 1)), u], axis=1)
+    np.testing.assert_allclose(mean, np.einsum("bi,bi->b", c, u_bar), rtol=1e-12, atol=1e-12)
+    form_var = np.einsum("bi,bij,bj->b", u_bar, sigma, u_bar)
+    np.testing.assert_allclose(var, form_var, rtol=1e-9, atol=1e-12 * np.abs(sigma).max())
+
+
 def test_query_validation_and_broadcasting(exported):
     posterior = load_posterior(exported)
     z = np.random.default_rng(1).uniform(-1, 1, (4, 2))
