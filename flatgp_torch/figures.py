@@ -17,9 +17,11 @@ Example::
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -36,6 +38,7 @@ __all__ = [
     "grouped_bar_chart",
     "line_plot",
     "path_plot",
+    "xy_panels",
     "xy_plot",
 ]
 
@@ -64,6 +67,28 @@ class Line:
     t: np.ndarray
     y: np.ndarray
     color: str
+
+
+#: Legend entries per column of a legend beside the axes (more entries: more columns).
+_LEGEND_ROWS = 12
+#: Inches a figure widens by for each legend column beyond the first.
+_LEGEND_COLUMN_WIDTH = 2.0
+
+
+def _side_legend(fig: Figure, ax: Any, entries: dict[str, Any] | None = None) -> None:
+    """The legend (``entries``: label -> handle; default: those of ``ax``) to the right of
+    ``ax``, where it hides no curve, in columns of at most :data:`_LEGEND_ROWS` entries (so that
+    it never outgrows the figure's height); the figure widens by :data:`_LEGEND_COLUMN_WIDTH`
+    per extra column."""
+    if entries is None:
+        entries = dict(zip(*reversed(ax.get_legend_handles_labels()), strict=True))
+    columns = max(1, math.ceil(len(entries) / _LEGEND_ROWS))
+    ax.legend(
+        list(entries.values()), list(entries), fontsize="small", loc="upper left",
+        bbox_to_anchor=(1.01, 1.0), ncol=columns,
+    )  # fmt: skip
+    width, height = fig.get_size_inches()
+    fig.set_size_inches(width + _LEGEND_COLUMN_WIDTH * (columns - 1), height)
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -137,11 +162,12 @@ def line_plot(
     """Plot ``lines`` over time, optionally a dashed ``reference`` and horizontal ``bounds``.
 
     The y-range follows the curves: a bound far outside them (more than half their span away)
-    is not drawn but named in the legend, so that small inputs stay readable.
+    is not drawn but named in the legend, so that small inputs stay readable. The legend sits
+    to the right of the axes, where it hides no curve.
     """
     if not lines:
         raise ValueError("lines: need at least one Line")
-    fig = Figure(figsize=(7.0, 3.4))
+    fig = Figure(figsize=(9.0, 3.4))
     ax = fig.add_subplot()
     if reference is not None:
         ax.plot(reference.t, reference.y, "--", color=reference.color, label=reference.label)
@@ -162,7 +188,7 @@ def line_plot(
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
-    ax.legend(fontsize="small", ncol=2)
+    _side_legend(fig, ax)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
@@ -227,24 +253,48 @@ def xy_plot(
     diagonal: bool = False,
 ) -> Path:
     """Plot each series as markers and lines; ``diagonal`` draws the line ``y = x`` (dashed)."""
-    if not series:
-        raise ValueError("series: need at least one XYSeries")
-    fig = Figure(figsize=(6.0, 3.6))
-    ax = fig.add_subplot()
-    if diagonal:
-        values = np.concatenate([s.x for s in series])
-        low, high = float(np.nanmin(values)), float(np.nanmax(values))
-        ax.plot([low, high], [low, high], "--", color="black", label="y = x")
-    for s in series:
-        ax.plot(s.x, s.y, "o-", color=s.color, label=s.label, linewidth=1.2, markersize=4)
-    if log_x:
-        ax.set_xscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
+    return xy_panels(
+        path, [("", series)], xlabel=xlabel, ylabel=ylabel, title=title, log_x=log_x,
+        diagonal=diagonal,
+    )  # fmt: skip
+
+
+def xy_panels(
+    path: Path,
+    panels: Sequence[tuple[str, Sequence[XYSeries]]],
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+    log_x: bool = False,
+    diagonal: bool = False,
+) -> Path:
+    """:func:`xy_plot` of each ``(panel title, series)`` side by side, on one y-axis; the legend
+    (every label once, the first panel's style) beside the last panel."""
+    if not panels or any(not series for _, series in panels):
+        raise ValueError("panels: need at least one panel, each with at least one XYSeries")
+    fig = Figure(figsize=(6.0 + 3.6 * (len(panels) - 1), 3.6))
+    axes = fig.subplots(1, len(panels), sharey=True, squeeze=False)[0]
+    legend: dict[str, Any] = {}
+    for ax, (panel_title, series) in zip(axes, panels, strict=True):
+        if diagonal:
+            values = np.concatenate([s.x for s in series])
+            low, high = float(np.nanmin(values)), float(np.nanmax(values))
+            ax.plot([low, high], [low, high], "--", color="black", label="y = x")
+        for s in series:
+            ax.plot(s.x, s.y, "o-", color=s.color, label=s.label, linewidth=1.2, markersize=4)
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+        if log_x:
+            ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        if panel_title:
+            ax.set_title(panel_title, fontsize="medium")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(ylabel)
     if title:
-        ax.set_title(title)
-    ax.legend(fontsize="small", ncol=2)
-    ax.grid(alpha=0.3)
+        fig.suptitle(title)
+    _side_legend(fig, axes[-1], legend)
     return _save(fig, path)
 
 

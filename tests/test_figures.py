@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -46,3 +47,25 @@ def test_figures_are_png_and_tolerate_missing_bars_and_far_bounds(tmp_path: Path
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert imread(path).ndim == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bars.png", "lines.png"]
+
+
+def test_many_series_get_a_legend_in_columns_that_fits_the_figure(tmp_path: Path) -> None:
+    """31 labelled curves over three panels: the legend beside the last panel in three columns,
+    every label once, and tight_layout still applies (it warns when a legend outgrows the figure)."""
+    x = np.array([0.68, 0.95, 0.997])
+    series = [figures.XYSeries(f"{k}/ekf", x, x - 0.01 * k, f"C{k % 10}") for k in range(30)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        path = figures.xy_panels(
+            tmp_path / "panels.png",
+            [("a", series), ("b", series), ("c", series)],
+            xlabel="level",
+            ylabel="coverage",
+            diagonal=True,
+        )
+    single = figures.xy_plot(tmp_path / "one.png", series[:3], xlabel="level", ylabel="coverage")
+    height, width = imread(path).shape[:2]
+    assert imread(single).shape[0] == height and width > 2.5 * imread(single).shape[1]
+    with pytest.raises(ValueError, match="each with at least one XYSeries"):
+        figures.xy_panels(tmp_path / "x.png", [("a", series), ("b", [])], xlabel="", ylabel="")
+    assert not (tmp_path / "x.png").exists()

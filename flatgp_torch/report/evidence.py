@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flatgp_torch.figures import XYSeries, xy_plot
+from flatgp_torch.figures import XYSeries, xy_panels, xy_plot
 from flatgp_torch.report.calibration import COVERAGE_SCALES, nominal_level
 from flatgp_torch.report.labels import controller_order, display_name, plural
 from flatgp_torch.report.markdown import cell_text, table
@@ -39,7 +39,11 @@ __all__ = [
     "sweep_section",
 ]
 
-_SERIES_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+#: One colour per series (matplotlib's ten "tab" colours), repeating only beyond ten.
+_SERIES_COLORS = (
+    "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
+    "tab:gray", "tab:olive", "tab:cyan",
+)  # fmt: skip
 _CHECKS = {
     "held_out": "held-out block",
     "evaluation_reference": "evaluation reference (nominal LQR)",
@@ -130,7 +134,7 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
         *(f"k = {k} ({100 * lv:.1f}%)" for k, lv in zip(COVERAGE_SCALES, levels, strict=True)),
     ]
     bodies: dict[str, list[list[str]]] = {name: [] for name in _CHECKS}
-    series = []
+    series: dict[str, list[XYSeries]] = {name: [] for name in _CHECKS}
     for position, (seed, entry) in enumerate(record.items()):
         for name in _CHECKS:
             check = entry.get(name)
@@ -141,8 +145,9 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
             bodies[name].append([seed, cell_text(count),
                                  *(f"{100 * coverage[str(k)]:.1f}%" for k in COVERAGE_SCALES)])  # fmt: skip
             color = _SERIES_COLORS[position % len(_SERIES_COLORS)]
-            series.append(XYSeries(f"{seed}, {name}", np.array(levels),
-                                   np.array([coverage[str(k)] for k in COVERAGE_SCALES]), color))  # fmt: skip
+            series[name].append(XYSeries(seed, np.array(levels),
+                                         np.array([coverage[str(k)] for k in COVERAGE_SCALES]),
+                                         color))  # fmt: skip
     betas = ", ".join(
         f"{seed}: {cell_text(e.get('beta_half'))} ({e.get('beta_half_source')})"
         for seed, e in record.items()
@@ -162,9 +167,11 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
     for name, title in _CHECKS.items():
         if bodies[name]:
             lines += [f"### {title}", "", *table(header, bodies[name])]
-    if series:
-        xy_plot(figures_dir / "calibration.png", series, xlabel="nominal level 2 Phi(k) - 1",
-                ylabel="empirical coverage", title="GP calibration, k = 1, 2, 3", diagonal=True)  # fmt: skip
+    panels = [(title, series[name]) for name, title in _CHECKS.items() if series[name]]
+    if panels:
+        xy_panels(figures_dir / "calibration.png", panels, xlabel="nominal level 2 Phi(k) - 1",
+                  ylabel="empirical coverage", title="GP calibration, k = 1, 2, 3 (per posterior,"
+                  " seed/targets)", diagonal=True)  # fmt: skip
         lines += ["![GP calibration](figures/calibration.png)", ""]
     return lines
 
