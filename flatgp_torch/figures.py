@@ -18,6 +18,7 @@ Example::
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +70,8 @@ class Line:
     color: str
 
 
+#: Width of a tick label's character at the default font size [pt] (an upper estimate).
+_TICK_CHARACTER_PT = 6.0
 #: Legend entries per column of a legend beside the axes (more entries: more columns).
 _LEGEND_ROWS = 12
 #: Inches a figure widens by for each legend column beyond the first.
@@ -124,8 +127,15 @@ def grouped_bar_chart(
     width = 0.8 / len(series)
     centres = np.arange(num_groups, dtype=np.float64)
     group_width = max(1.1, 0.5 + 0.3 * len(series))  # inches, room for two-line labels
-    fig = Figure(figsize=(min(16.0, max(4.0, group_width * num_groups + 2.5)), 3.6))
+    fig_width = min(16.0, max(4.0, group_width * num_groups + 2.5))
+    fig = Figure(figsize=(fig_width, 3.6))
     ax = fig.add_subplot()
+    # wrap each line of a group's label to the width a group gets (tick labels never overlap)
+    characters = max(6, int((fig_width - 2.5) / num_groups * 72 / _TICK_CHARACTER_PT))
+    labels = [
+        "\n".join(textwrap.fill(line, characters, break_long_words=False) for line in g.split("\n"))
+        for g in groups
+    ]
     for k, s in enumerate(series):
         x = centres - 0.4 + width * (k + 0.5)
         drawn = np.isfinite(s.values)
@@ -138,7 +148,7 @@ def grouped_bar_chart(
         ax.bar(
             x[drawn], s.values[drawn], width=width, color=color, label=s.label, yerr=yerr, capsize=3
         )
-    ax.set_xticks(centres, list(groups))
+    ax.set_xticks(centres, labels)
     ax.set_ylabel(ylabel)
     if log_scale:
         ax.set_yscale("log")
