@@ -155,7 +155,7 @@ def grouped_bar_chart(
     if title:
         ax.set_title(title)
     if len(series) > 1:
-        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        _side_legend(fig, ax)
     ax.grid(axis="y", alpha=0.3, which="both")
     return _save(fig, path)
 
@@ -332,6 +332,6 @@ def path_plot(
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
-    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    _side_legend(fig, ax)
     ax.grid(alpha=0.3)
     return _save(fig, path)
