@@ -15,6 +15,7 @@ the nominal LQR on the Euclidean error.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ import numpy as np
 from flatgp_torch.atomic import atomic_write_text
 from flatgp_torch.figures import BarSeries, Line, XYSeries, grouped_bar_chart, line_plot, path_plot
 from flatgp_torch.report.context import context_section, training_section, warnings_section
-from flatgp_torch.report.labels import controller_order, format_seconds
+from flatgp_torch.report.labels import controller_order, display_name, format_seconds
 from flatgp_torch.report.markdown import table
 from flatgp_torch.report.results import STATE_FEEDBACK, ChannelBounds
 from flatgp_torch.report.statistics import SeedInterval, nested_interval
@@ -98,8 +99,9 @@ def _scenario_text(scenario: PlaneScenario) -> str:
 
 
 def _slug(*parts: object) -> str:
+    """A file-name stem: letters, digits, ``-`` and ``.``, one ``_`` for every other run."""
     text = "_".join(str(part) for part in parts)
-    return "".join(c if c.isalnum() or c in "-." else "_" for c in text)
+    return re.sub(r"[^\w.-]+|_+", "_", text, flags=re.ASCII).strip("_")
 
 
 def _interval(value: SeedInterval) -> str:
@@ -152,7 +154,7 @@ def _verdict_section(rows: Sequence[Mapping[str, Any]], names: Mapping[str, str]
             feedback,
             setting_text(bounds),
             _scenario_text(scenario),
-            label,
+            display_name(label),
             f"{error:.4g}",
             f"{nominal:.4g}",
             f"{error / nominal:.3g}" if nominal > 0 else "—",
@@ -188,7 +190,7 @@ def _setting_tables(
     }
     lines = ["### Euclidean tracking error mean ||y - y_ref||", ""]
     lines += table(
-        ["scenario", *controllers],
+        ["scenario", *map(display_name, controllers)],
         [
             [_scenario_text(s), *(_interval(nested_interval(cells[c], "mean_abs_error"))
                                   if c in cells else "—" for c in controllers)]
@@ -197,7 +199,7 @@ def _setting_tables(
     )  # fmt: skip
     lines += ["### Mean absolute error of each flat output", ""]
     lines += table(
-        ["scenario", "output", *controllers],
+        ["scenario", "output", *map(display_name, controllers)],
         [
             [_scenario_text(s), name,
              *(f"{_mean_of(cells[c], 'output_mean_abs_errors', i):.4g}" if c in cells else "—"
@@ -211,7 +213,7 @@ def _setting_tables(
     lines += table(
         ["controller", "input", "mean abs(u)", "max abs(u)", "on a bound", "total variation"],
         [
-            [c, f"u{j + 1}", f"{_mean_of(group, 'input_mean_abs', j):.4g}",
+            [display_name(c), f"u{j + 1}", f"{_mean_of(group, 'input_mean_abs', j):.4g}",
              f"{max(row['input_max_abs'][j] for row in group):.4g}",
              f"{100 * _mean_of(group, 'input_saturation_rates', j):.1f}%",
              f"{_mean_of(group, 'input_total_variation', j):.4g}"]
@@ -235,7 +237,7 @@ def _setting_tables(
             header += [f"violated: {name}", "slack active"]
         body = []
         for c, group in by_controller.items():
-            cells = [c]
+            cells = [display_name(c)]
             for j in range(len(constraints)):
                 worst = max(r["constraint_violation_rates"][j] for r in group)
                 cells.append(
@@ -252,7 +254,7 @@ def _setting_tables(
         ["controller", "CLF condition (mean)", "CLF condition (worst run)", "fallbacks",
          "slack active", "median step", "p99 step"],
         [
-            [c, f"{100 * _mean_of(group, 'clf_condition_rate'):.1f}%",
+            [display_name(c), f"{100 * _mean_of(group, 'clf_condition_rate'):.1f}%",
              f"{100 * min(r['clf_condition_rate'] for r in group):.1f}%",
              str(sum(r["fallbacks"] for r in group)),
              "—" if group[0]["slack_active_rate"] is None
@@ -275,7 +277,7 @@ def _time_figure(
         for c in controllers
     ]  # fmt: skip
     series = [
-        BarSeries(c, np.array([value * 1e6]), None, _COLORS[k % len(_COLORS)])
+        BarSeries(display_name(c), np.array([value * 1e6]), None, _COLORS[k % len(_COLORS)])
         for k, (c, value) in enumerate(zip(controllers, medians, strict=True))
     ]
     grouped_bar_chart(path, groups=["median step"], series=series, ylabel="time per step [us]")
@@ -299,7 +301,7 @@ def _trace_figures(
         stem = _slug(feedback, setting_text(bounds), *scenario)
         path_plot(
             figures / f"path_{stem}.png",
-            [XYSeries(c, runs[c].y[:, 0], runs[c].y[:, 1], colors[c]) for c in order],
+            [XYSeries(display_name(c), runs[c].y[:, 0], runs[c].y[:, 1], colors[c]) for c in order],
             reference=XYSeries("reference", first.y_ref[:, 0], first.y_ref[:, 1], "black"),
             xlabel=f"{outputs[0]} [m]",
             ylabel=f"{outputs[1]} [m]" if len(outputs) > 1 else "",
@@ -310,7 +312,7 @@ def _trace_figures(
             channel = None if first.input_bounds is None else first.input_bounds[j]
             line_plot(
                 figures / f"input_{stem}_u{j + 1}.png",
-                lines=[Line(c, runs[c].t, runs[c].u[:, j], colors[c]) for c in order],
+                lines=[Line(display_name(c), runs[c].t, runs[c].u[:, j], colors[c]) for c in order],
                 ylabel=f"u{j + 1}",
                 bounds=() if channel is None else tuple(channel),
                 title=f"input u{j + 1}: {_scenario_text(scenario)}",

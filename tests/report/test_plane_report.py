@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from flatgp_torch import report
+from flatgp_torch.report.labels import display_name
 from flatgp_torch.report.plane import PlaneTrace, setting_text
 
 CONTROLLERS = {"nominal_lqr": "nominal_lqr", "socp": "socp", "socp_clarabel": "socp"}
@@ -139,7 +140,7 @@ def test_tables_are_the_means_of_results_json(written: tuple[Path, list[dict], s
     for controller in CONTROLLERS:
         values = [r["mean_abs_error"] for r in unbounded
                   if r["controller"] == controller and r["reference"] == "circle"]  # fmt: skip
-        shown = circle[header.index(controller)]
+        shown = circle[header.index(display_name(controller))]
         assert float(shown.split(" ± ")[0]) == pytest.approx(np.mean(values), rel=1e-3)
     per_output = _section(text, "### Mean absolute error of each flat output", setting)
     line = next(
@@ -154,15 +155,16 @@ def test_tables_are_the_means_of_results_json(written: tuple[Path, list[dict], s
         np.mean(values), rel=1e-3
     )
     constraints = _section(text, "### Flat-state chance constraints", setting)
-    shown = _cells(constraints, "nominal_lqr")[1]
+    shown = _cells(constraints, display_name("nominal_lqr"))[1]
     rates = [
         r["constraint_violation_rates"][0] for r in unbounded if r["controller"] == "nominal_lqr"
     ]
     assert float(shown.split("%")[0]) == pytest.approx(100 * np.mean(rates), abs=0.005)
     assert f"worst {100 * max(rates):.2f}%" in shown
-    assert _cells(constraints, "nominal_lqr")[2] == "—"
+    assert _cells(constraints, display_name("nominal_lqr"))[2] == "—"
     slack = [r["constraint_slack_active_rates"][0] for r in unbounded if r["controller"] == "socp"]
-    assert float(_cells(constraints, "socp")[2].rstrip("%")) == pytest.approx(100 * np.mean(slack))
+    shown = _cells(constraints, display_name("socp"))[2]
+    assert float(shown.rstrip("%")) == pytest.approx(100 * np.mean(slack))
 
 
 def test_verdict_compares_every_socp_entry_with_the_nominal_lqr(
@@ -186,7 +188,8 @@ def test_verdict_compares_every_socp_entry_with_the_nominal_lqr(
             )
             for controller in CONTROLLERS
         }  # fmt: skip
-        socp, nominal = means[cells[3]], means["nominal_lqr"]
+        shown_names = {display_name(controller): controller for controller in CONTROLLERS}
+        socp, nominal = means[shown_names[cells[3]]], means["nominal_lqr"]
         assert float(cells[4]) == pytest.approx(socp, rel=1e-3)
         assert float(cells[5]) == pytest.approx(nominal, rel=1e-3)
         assert cells[7] == ("SOCP better" if socp < nominal else "nominal LQR better")
