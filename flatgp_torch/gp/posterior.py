@@ -306,7 +306,8 @@ class AffinePosterior:
             )
         u_bar = np.concatenate([np.ones((*u_arr.shape[:-1], 1)), u_arr], axis=-1)
         queries = self._as_queries(z)
-        if queries.ndim == 2 and u_bar.ndim <= 2:  # one input per query: the direct products
+        one_per_query = u_bar.ndim == 1 or (u_bar.ndim == 2 and u_bar.shape[0] in (1, len(queries)))
+        if queries.ndim == 2 and one_per_query:  # one input per query: the direct products
             u_rows = np.broadcast_to(u_bar, (queries.shape[0], self._m + 1))
             step = self._chunk_rows()
             parts = [
@@ -314,7 +315,7 @@ class AffinePosterior:
                 for start in range(0, queries.shape[0], step)
             ]
             mean, var = (np.concatenate(part) for part in zip(*parts, strict=True))
-        else:  # e.g. many inputs at one state: through the affine form
+        else:  # e.g. many inputs at one state: the affine form, broadcast
             c, sigma = self.affine_form(queries)
             mean = np.einsum("...i,...i->...", c, u_bar)
             var = np.einsum("...i,...ij,...j->...", u_bar, sigma, u_bar)

@@ -41,7 +41,7 @@ from flatgp_torch.report.labels import (
     scenario_text,
 )
 from flatgp_torch.report.markdown import table as markdown_table
-from flatgp_torch.report.results import validate_rows
+from flatgp_torch.report.results import validated
 from flatgp_torch.report.statistics import ErrorTable, TimeSummary, error_tables, time_summaries
 
 __all__ = [
@@ -192,7 +192,7 @@ def claims(
 ) -> list[Claim]:
     """The paper's Section V claims, measured on the rows run with ``state_feedback``; bounds are
     named in ``input_unit`` (see :func:`~flatgp_torch.report.labels.bounds_text`)."""
-    clean = validate_rows(rows)
+    clean = validated(rows)
     result = []
     for table in error_tables(clean):
         if table.state_feedback != state_feedback:

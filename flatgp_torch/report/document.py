@@ -48,7 +48,7 @@ from flatgp_torch.report.results import (
     Scenario,
     ValidatedRows,
     check_bounds,
-    validate_rows,
+    validated,
 )
 from flatgp_torch.report.statistics import (
     ErrorTable,
@@ -384,7 +384,7 @@ def write_report(
     ``reference``) and their :class:`~flatgp_torch.report.plane.PlaneTrace` s get the report of
     :mod:`flatgp_torch.report.plane` instead.
     """
-    clean = validate_rows(rows)
+    clean = validated(rows)
     if not clean:
         raise ValueError("rows: no result rows to report")
     if not isinstance(context, Mapping):

@@ -101,7 +101,7 @@ def _scenario_text(scenario: PlaneScenario) -> str:
 def _slug(*parts: object) -> str:
     """A file-name stem: letters, digits, ``-`` and ``.``, one ``_`` for every other run."""
     text = "_".join(str(part) for part in parts)
-    return re.sub(r"[^\w.-]+|_+", "_", text, flags=re.ASCII).strip("_")
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", text).strip("_")
 
 
 def _interval(value: SeedInterval) -> str:

@@ -48,6 +48,7 @@ __all__ = [
     "row_bounds",
     "scenario_key",
     "validate_rows",
+    "validated",
     "write_results",
 ]
 
@@ -229,17 +230,23 @@ def parse_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[ResultR
 
 
 class ValidatedRows(list):  # type: ignore[type-arg]
-    """The list :func:`validate_rows` returns: rows already checked, which it passes through
-    unchanged (the report validates its rows once, not in every table and claim it builds).
-    Its rows are the dicts it was made with; change one and this is no longer a validation."""
+    """The rows :func:`validated` returns: already checked, passed through by :func:`validated`
+    unchanged. Only the report's own chain (:func:`~flatgp_torch.report.write_report` and the
+    tables and claims it builds) makes and reads them, so that it validates its rows once;
+    :func:`validate_rows`, :func:`read_results` and :func:`write_results` always check."""
 
 
 def validate_rows(rows: Sequence[Mapping[str, object] | ResultRow]) -> list[dict[str, object]]:
-    """:func:`parse_rows` as plain-Python dicts with keys in :data:`ROW_KEYS` order (a
-    :class:`ValidatedRows`, returned as it is when passed again)."""
+    """:func:`parse_rows` as plain-Python dicts with keys in :data:`ROW_KEYS` order."""
+    return [to_data(row) for row in parse_rows(rows)]
+
+
+def validated(rows: Sequence[Mapping[str, object] | ResultRow]) -> ValidatedRows:
+    """:func:`validate_rows` as a :class:`ValidatedRows`; a :class:`ValidatedRows` is returned
+    as it is (not checked again)."""
     if type(rows) is ValidatedRows:
         return rows
-    return ValidatedRows(to_data(row) for row in parse_rows(rows))
+    return ValidatedRows(validate_rows(rows))
 
 
 def _csv_cell(value: object) -> str:

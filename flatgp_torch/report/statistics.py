@@ -37,7 +37,7 @@ from flatgp_torch.report.results import (
     Bounds,
     Scenario,
     scenario_key,
-    validate_rows,
+    validated,
 )
 
 __all__ = [
@@ -188,7 +188,7 @@ class ControllerError:
 def error_tables(rows: Sequence[Mapping[str, object]]) -> list[ErrorTable]:
     """One :class:`ErrorTable` of ``mean_abs_error`` per (state feedback, bound setting)."""
     groups: dict[tuple[str, Bounds | None], dict[tuple[Scenario, str], list[Mapping]]] = {}
-    for row in validate_rows(rows):
+    for row in validated(rows):
         feedback, bounds, amplitude, omega = scenario_key(row)
         cells = groups.setdefault((feedback, bounds), {})
         cells.setdefault(((amplitude, omega), row["controller"]), []).append(row)
@@ -236,9 +236,7 @@ def _by_controller(
 def time_summaries(rows: Sequence[Mapping[str, object]], state_feedback: str) -> list[TimeSummary]:
     """Pooled per-step time of each (controller, bound setting) run with ``state_feedback``."""
     summaries = []
-    for (controller, constrained), group in _by_controller(
-        validate_rows(rows), state_feedback
-    ).items():
+    for (controller, constrained), group in _by_controller(validated(rows), state_feedback).items():
         means = np.array([row["step_time_mean_s"] for row in group])
         stds = np.array([row["step_time_std_s"] for row in group])
         pooled_mean = float(means.mean())
@@ -265,9 +263,7 @@ def guarantee_summaries(
 ) -> list[GuaranteeSummary]:
     """CLF-condition rate (mean and worst run), total fallbacks and mean saturation rate."""
     summaries = []
-    for (controller, constrained), group in _by_controller(
-        validate_rows(rows), state_feedback
-    ).items():
+    for (controller, constrained), group in _by_controller(validated(rows), state_feedback).items():
         clf = [row["clf_condition_rate"] for row in group]
         summaries.append(
             GuaranteeSummary(
@@ -294,7 +290,7 @@ def _optional_mean(rows: Sequence[Mapping[str, object]], key: str) -> float | No
 
 def controller_errors(rows: Sequence[Mapping[str, object]]) -> list[ControllerError]:
     """:class:`ControllerError` per (state feedback, controller, bound setting), report order."""
-    clean = validate_rows(rows)
+    clean = validated(rows)
     summaries = []
     for feedback in STATE_FEEDBACK:
         for (controller, constrained), group in _by_controller(clean, feedback).items():

@@ -153,6 +153,12 @@ def test_query_validation_and_broadcasting(exported):
     mean_u, var_u = posterior.predict(z[0], np.array([[0.7], [-0.2]]))
     assert mean_u.shape == (2,)
     np.testing.assert_allclose([mean_u[0], var_u[0]], [mean_b[0], var_b[0]], rtol=1e-12)
+    for state in (z[0], z[:1]):  # one state, several inputs, either shape
+        mean_k, var_k = posterior.predict(state, np.array([0.7, -0.2, 1.5]))
+        assert mean_k.shape == var_k.shape == (3,)
+        np.testing.assert_allclose([mean_k[0], var_k[0]], [mean_b[0], var_b[0]], rtol=1e-12)
+    with pytest.raises(ValueError):  # 4 states against 3 inputs do not broadcast
+        posterior.predict(z, np.array([0.7, -0.2, 1.5]))
     c, sigma = posterior.affine_form(z)
     assert c.shape == (4, 2) and sigma.shape == (4, 2, 2)
     np.testing.assert_array_equal(sigma, np.swapaxes(sigma, -1, -2))

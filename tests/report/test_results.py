@@ -105,14 +105,19 @@ def test_a_typed_row_is_validated_once_and_passes_through() -> None:
     assert results.validate_rows([row]) == [{**make_row(seed=3, omega=0.9), **NEW_FIELDS}]
 
 
-def test_validated_rows_pass_through_and_a_plain_copy_is_checked_again() -> None:
-    clean = results.validate_rows([make_row(seed=0), make_row(seed=1)])
+def test_the_report_chain_validates_once_and_the_public_api_always_checks(
+    tmp_path: Path,
+) -> None:
+    clean = results.validated([make_row(seed=0), make_row(seed=1)])
     assert isinstance(clean, results.ValidatedRows)
-    assert results.validate_rows(clean) is clean  # the report validates once
-    copied = [dict(row) for row in clean]
-    copied[1]["seed"] = 0  # a plain list is validated again: the duplicate is found
-    with pytest.raises(ValueError, match=r"rows\.1: duplicates rows\.0"):
-        results.validate_rows(copied)
+    assert results.validated(clean) is clean  # the report's tables and claims: no second check
+    clean[1]["seed"] = 0  # a changed row: the public functions still find the duplicate
+    for check in (results.validate_rows, lambda rows: results.write_results(tmp_path, rows)):
+        with pytest.raises(ValueError, match=r"rows\.1: duplicates rows\.0"):
+            check(clean)
+    assert list(tmp_path.iterdir()) == []
+    results.write_results(tmp_path, [make_row(seed=0)])
+    assert type(results.read_results(tmp_path)) is list  # a user's rows are plain rows
 
 
 #: The optional multi-output fields, ``None`` on a single-output row.
