@@ -122,6 +122,7 @@ class InversePosterior:
         if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(mean_constant):
             raise ValueError("the inverse posterior's arrays must be finite")
         self._scaled_inputs = inputs / lengthscale
+        self._scaled_inputs_t = np.ascontiguousarray(self._scaled_inputs.T)  # (n + 1, N)
         self._weights = weights
         # L^{-1}, once: per query, a product with it is faster than a triangular solve with the
         # few right-hand sides of one step (BLAS-3 instead of a latency-bound substitution).
@@ -131,7 +132,7 @@ class InversePosterior:
         self._inverse_lengthscale = 1.0 / lengthscale
         self._outputscale = float(outputscale)
         self._mean_constant = float(mean_constant)
-        self._derivative_prior = self._outputscale / lengthscale[-1] ** 2
+        self._derivative_prior = self._outputscale / float(lengthscale[-1]) ** 2
         self._noise_variance = float(noise_variance)
 
     @property
@@ -170,6 +171,8 @@ class InversePosterior:
         z = np.asarray(z, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
         single = z.ndim == 1
+        if single and v.ndim == 0 and z.shape[0] == self.state_dim:
+            return self._predict_one(z, float(v))
         queries = np.column_stack([np.atleast_2d(z), np.atleast_1d(v)])
         if queries.shape[1] != self._scaled_inputs.shape[1]:
             raise ValueError(
@@ -194,3 +197,25 @@ class InversePosterior:
         if single:
             return InversePrediction(*(field[0] for field in vars(result).values()))
         return result
+
+    def _predict_one(self, z: FloatArray, v: float) -> InversePrediction:
+        """:meth:`predict` of one query (the per-step path of the robust LQR): the same products
+        on ``(N,)`` rows, the results as Python floats."""
+        query = np.append(z, v) * self._inverse_lengthscale
+        difference = self._scaled_inputs_t - query[:, None]  # x_i - x, scaled: (n + 1, N)
+        np.square(difference[:-1], out=difference[:-1])
+        r2 = difference[:-1].sum(axis=0)
+        offset = difference[-1]  # (X_{i,v} - v) / l_v
+        r2 += offset * offset
+        kernel = np.exp(-0.5 * r2)
+        kernel *= self._outputscale
+        rows = np.stack([kernel, offset * (self._inverse_lengthscale[-1] * kernel)])
+        mean, mean_derivative = (rows @ self._weights).tolist()
+        white_k, white_d = self._whitened(rows)
+        return InversePrediction(
+            mean=self._mean_constant + mean,
+            variance=max(self._outputscale - float(white_k @ white_k), 0.0),
+            mean_derivative=mean_derivative,
+            derivative_variance=max(self._derivative_prior - float(white_d @ white_d), 0.0),
+            covariance=-float(white_k @ white_d),
+        )

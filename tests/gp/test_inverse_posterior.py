@@ -133,6 +133,19 @@ def test_derivative_variance_is_the_variance_of_the_difference_quotient_in_the_l
     assert predicted == pytest.approx(quotient, rel=1e-3)
 
 
+def test_one_query_equals_its_row_of_a_batch() -> None:
+    """The per-step path (one query, Python floats) against the batched one."""
+    runtime = _runtime(_model(6))
+    rng = np.random.default_rng(6)
+    z, v = rng.uniform(-2.0, 2.0, (20, 3)), rng.uniform(-2.0, 2.0, 20)
+    batch = runtime.predict(z, v)
+    for i in range(20):
+        one = runtime.predict(z[i], float(v[i]))
+        for name, value in vars(one).items():
+            assert type(value) is float
+            assert value == pytest.approx(getattr(batch, name)[i], rel=1e-12, abs=1e-14)
+
+
 def test_one_query_and_batch_shapes() -> None:
     runtime = _runtime(_model(5))
     one = runtime.predict(np.zeros(3), 0.0)
