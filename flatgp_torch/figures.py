@@ -78,15 +78,18 @@ _LEGEND_ROWS = 12
 _LEGEND_COLUMN_WIDTH = 2.0
 
 
-def _side_legend(fig: Figure, ax: Any, entries: dict[str, Any] | None = None) -> None:
-    """The legend (``entries``: label -> handle; default: those of ``ax``) to the right of
-    ``ax``, where it hides no curve, in columns of at most :data:`_LEGEND_ROWS` entries (so that
-    it never outgrows the figure's height); the figure widens by :data:`_LEGEND_COLUMN_WIDTH`
-    per extra column."""
-    if entries is None:
-        entries = dict(zip(*reversed(ax.get_legend_handles_labels()), strict=True))
+def _side_legend(fig: Figure, *axes: Any) -> None:
+    """One legend of every label of ``axes`` (once each, the first axes' style) to the right of
+    the last, where it hides no curve, in columns of at most :data:`_LEGEND_ROWS` entries (so
+    that it never outgrows the figure's height); the figure widens by
+    :data:`_LEGEND_COLUMN_WIDTH` per extra column."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        handles, labels = ax.get_legend_handles_labels()
+        for label, handle in zip(labels, handles, strict=True):
+            entries.setdefault(label, handle)
     columns = max(1, math.ceil(len(entries) / _LEGEND_ROWS))
-    ax.legend(
+    axes[-1].legend(
         list(entries.values()), list(entries), fontsize="small", loc="upper left",
         bbox_to_anchor=(1.01, 1.0), ncol=columns,
     )  # fmt: skip
@@ -285,7 +288,6 @@ def xy_panels(
         raise ValueError("panels: need at least one panel, each with at least one XYSeries")
     fig = Figure(figsize=(6.0 + 3.6 * (len(panels) - 1), 3.6))
     axes = fig.subplots(1, len(panels), sharey=True, squeeze=False)[0]
-    legend: dict[str, Any] = {}
     for ax, (panel_title, series) in zip(axes, panels, strict=True):
         if diagonal:
             values = np.concatenate([s.x for s in series])
@@ -293,8 +295,6 @@ def xy_panels(
             ax.plot([low, high], [low, high], "--", color="black", label="y = x")
         for s in series:
             ax.plot(s.x, s.y, "o-", color=s.color, label=s.label, linewidth=1.2, markersize=4)
-        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
-            legend.setdefault(label, handle)
         if log_x:
             ax.set_xscale("log")
         ax.set_xlabel(xlabel)
@@ -304,7 +304,7 @@ def xy_panels(
     axes[0].set_ylabel(ylabel)
     if title:
         fig.suptitle(title)
-    _side_legend(fig, axes[-1], legend)
+    _side_legend(fig, *axes)
     return _save(fig, path)
 
 

@@ -98,7 +98,9 @@ def test_mean_variance_and_derivatives_equal_gpytorch(seed: int) -> None:
                 lambda q: model(q.unsqueeze(0)).mean[0], query
             )
         derivative_variance, covariance, derivative_mean = _derivative_gp(model, query)
-        one = runtime.predict(query[:3].numpy(), float(query[3]))
+        one = runtime.predict(query[:3].numpy(), float(query[3]))  # the per-step path
+        assert one.mean == pytest.approx(float(reference.mean[i]), abs=1e-9)
+        assert one.variance == pytest.approx(float(reference.variance[i]), abs=1e-9)
         assert one.mean_derivative == pytest.approx(float(gradient[-1]), abs=1e-8)
         assert one.mean_derivative == pytest.approx(derivative_mean, abs=1e-8)
         assert one.derivative_variance == pytest.approx(derivative_variance, abs=1e-8)
