@@ -16,7 +16,9 @@ builds it: DESIGN §3 saw Clarabel cycle with the slack inside the cone):
 The sparsity pattern depends only on the structure, so one ``clarabel.DefaultSolver`` is built
 per structure and settings; each step writes the numbers straight into the CSC data arrays
 (positions precomputed here: the rows that change form one dense block ``[b, A_u]``) and
-hands them to ``DefaultSolver.update``; no cvxpy.
+hands them to ``DefaultSolver.update``; no cvxpy. An update keeps the equilibration of the data
+the solver was built on, so a kept solver that does not reach ``Solved`` is rebuilt on the
+step's data (and kept instead) before the filter's retries.
 """
 
 from __future__ import annotations
@@ -137,8 +139,12 @@ class DirectFilterProblem:
         np.take(u_max, self._upper_index, out=self._b[self._upper_rows])
         np.negative(u_min[self._lower_index], out=self._b[self._lower_rows])
 
-    def _solver(self, key: tuple[tuple[str, Any], ...]) -> clarabel.DefaultSolver:
-        solver = self._solvers.get(key)
+    def _solver(
+        self, key: tuple[tuple[str, Any], ...], rebuild: bool = False
+    ) -> clarabel.DefaultSolver:
+        """The solver of ``key`` holding this step's data: the kept one, updated, or (none yet,
+        or ``rebuild``) a new one built on this step's data."""
+        solver = None if rebuild else self._solvers.get(key)
         if solver is not None:
             solver.update(P=self._p_data, q=self._q, A=self._a_data, b=self._b)
             return solver
@@ -170,7 +176,13 @@ class DirectFilterProblem:
         """
         self._fill(data, u_min, u_max)
         try:
+            kept = settings in self._solvers
             solution = self._solver(settings).solve()
+            if kept and str(solution.status) != "Solved":
+                # Clarabel's data updates keep the equilibration of the data the solver was built
+                # on; far from it (seen after an infeasible instance) the solve can stall or end
+                # inaccurate. Rebuilt on this step's data, the solver is kept in its place.
+                solution = self._solver(settings, rebuild=True).solve()
         except Exception:  # e.g. a rejected data update: it must not stop the control loop
             return None, FALLBACK_SOLVER_ERROR
         label = _CLARABEL_STATUS.get(str(solution.status))

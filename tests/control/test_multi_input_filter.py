@@ -317,6 +317,24 @@ def test_the_direct_path_solves_a_planar_quadrotor_step_where_clarabel_stalled(r
     assert objective(instance, solution.u) <= best + RELATIVE_GAP * max(1.0, abs(best))
 
 
+@pytest.mark.parametrize(("seed", "family"), [(2, "infeasible"), (9, "generic"), (13, "singular")])
+def test_a_kept_solver_does_not_carry_an_earlier_instance_s_scaling(seed: int, family: str) -> None:
+    """Clarabel's data updates keep the equilibration of the first data: after these instances
+    (found by search) instance 27406 ended ``optimal_retried`` or ``optimal_inaccurate`` on the
+    kept solver, ``optimal`` on a new one. The direct path rebuilds a kept solver that fails."""
+    target = random_instance(np.random.default_rng(27406), "generic")
+    first = random_instance(np.random.default_rng(seed), family)
+    solver = MultiInputFilter(
+        2, 2, u_min=target.u_min, u_max=target.u_max, chance=chance_of(target),
+        method="direct", max_iter=200,  # Clarabel's default; own solvers, no shared history
+    )  # fmt: skip
+    solver.solve(first.c, first.sigma, **first.kwargs(), z=first.z)
+    solution = solver.solve(target.c, target.sigma, **target.kwargs(), z=target.z)
+    assert solution.status == "optimal"
+    best, _ = reference_minimum(target, np.random.default_rng(0))
+    assert objective(target, solution.u) <= best + RELATIVE_GAP * max(1.0, abs(best))
+
+
 def test_the_cvxpy_reference_solves_generic_instance_27406() -> None:
     """cvxpy + Clarabel stopped at their iteration limit on this instance (found by
     scripts/stress.sh; also with max_iter=1000 or without equilibration) until the rows' scale
