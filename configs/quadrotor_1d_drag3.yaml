@@ -65,6 +65,8 @@ evaluation:
   sim_dt: 0.001                            # RK4 step of the plant [s]
   seeds: [0, 1, 2]                         # sensor-noise seeds of the EKF runs
   state_feedback: [ekf, "true"]            # EKF in the loop, and the true flat state (paper)
+  timed_rollouts: first_seeds              # time decisions on training seed 0, noise seed 0 (as the *_clarabel
+                                           # entries); the other rollouts share one batched GP query per step
 execution:
   workers: auto                            # worker processes: auto = the usable cores
   backend: local                           # local processes, or ray (execution.ray_address)

@@ -378,6 +378,12 @@ class EvaluationConfig:
     ``initial_state_std`` (one std per flat-state coordinate; ``null``: off) starts each
     rollout of noise seed ``s`` at the reference's flat state plus a Gaussian offset drawn
     from ``s`` (:func:`flatgp_torch.pipelines.rollout_tasks.initial_states`).
+    ``timed_rollouts`` ``"all"``: every rollout times its controller's decisions, each
+    controller querying the posterior itself; ``"first_seeds"``: only the rollouts of the first
+    training seed and the first noise seed (of each controller entry) are timed, and the other
+    rollouts of a batch share one batched posterior query per step
+    (:mod:`flatgp_torch.pipelines.shared_queries`: the same decisions to rounding, at a
+    fraction of the cost) and record no decision time.
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)
@@ -393,6 +399,7 @@ class EvaluationConfig:
     )
     sweeps: Mapping[str, tuple[Any, ...]] = field(default_factory=dict)
     initial_state_std: tuple[float, ...] | None = field(default=None, metadata=_NON_NEGATIVE_ALL)
+    timed_rollouts: Literal["all", "first_seeds"] = "all"
 
     def __post_init__(self) -> None:
         _check_timing(self.duration, self.control_dt, self.sim_dt)

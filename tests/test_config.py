@@ -57,9 +57,10 @@ def test_defaults_equal_the_paper_config() -> None:
     ``output.name`` is the file's stem, ``{}`` parameters are the system's own defaults (the
     plant's, not ours, is the truth), and ``sensor.indices: null`` is the whole flat state.
     One is a modelling choice of the paper config (the bound on the alpha lengthscales, see
-    docs/experiments.md). Three set the size of the run, not the experiment: the paper config repeats it over five
-    training seeds on every core, with the cvxpy timing entries on the first training seed and noise seed only;
-    the defaults train ``training.seed`` alone on one process.
+    docs/experiments.md). Four set the size of the run, not the experiment: the paper config repeats it over five
+    training seeds on every core, with the cvxpy timing entries on the first training seed and noise seed only,
+    and times the other entries on those seeds too; the defaults train ``training.seed`` alone on one
+    process and time every rollout.
     """
     paper = cfg.to_dict(cfg.load_config(CONFIG_DIR / "quadrotor_1d.yaml"))
     defaults = cfg.to_dict(cfg.ExperimentConfig())
@@ -84,6 +85,9 @@ def test_defaults_equal_the_paper_config() -> None:
         assert (entry.pop("max_training_seeds"), entry.pop("seeds")) == (1, [0])
         entry["max_training_seeds"], entry["seeds"] = None, None
     assert defaults["training"].pop("seeds") is None
+    # the fast-path entries are timed where the timing entries run (issue 9, session 7)
+    assert paper["evaluation"].pop("timed_rollouts") == "first_seeds"
+    assert defaults["evaluation"].pop("timed_rollouts") == "all"
     assert paper["execution"].pop("workers") == "auto"
     assert defaults["execution"].pop("workers") == 1
     assert paper == defaults
@@ -199,7 +203,7 @@ def test_paper_config_states_the_paper_values() -> None:
         ),
         (
             {"evaluation": {"omegas": [1]}},
-            "evaluation.omegas: unknown key 'omegas' (valid: control_dt, duration, initial_state_std, input_bounds, scenarios, seeds, sim_dt, state_feedback, sweeps)",
+            "evaluation.omegas: unknown key 'omegas' (valid: control_dt, duration, initial_state_std, input_bounds, scenarios, seeds, sim_dt, state_feedback, sweeps, timed_rollouts)",
         ),
         ({"controllers": [{"label": "x"}]}, "controllers.0: missing required key(s) ['name']"),
         (

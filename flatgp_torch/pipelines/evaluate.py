@@ -285,9 +285,11 @@ def rollout_specs(
     training_seeds: Sequence[TrainingSeed] = (None,),
     points: Sequence[SweepPoint] = ({},),
 ) -> Iterator[RolloutSpec]:
-    """Every cell of the evaluation grid, in a fixed order (sweep point, training seed, ...)."""
+    """Every cell of the evaluation grid, in a fixed order (sweep point, training seed, ...);
+    timed as ``evaluation.timed_rollouts`` says."""
     for point_index, point in enumerate(points):
         evaluation = apply_point(config, point).evaluation
+        every_timed = evaluation.timed_rollouts == "all"
         swept = tuple(point.items())
         for rank, training_seed in enumerate(training_seeds):
             for index, entry in enumerate(config.controllers):
@@ -299,10 +301,11 @@ def rollout_specs(
                         for omega in scenario.omegas:
                             for feedback in evaluation.state_feedback:
                                 for seed in seeds[:1] if feedback == "true" else seeds:
+                                    timed = every_timed or (rank == 0 and seed == seeds[0])
                                     yield RolloutSpec(
                                         index, bounds, scenario.kind, scenario.amplitude,
                                         omega, feedback, seed, training_seed, point_index, swept,
-                                        scenario.amplitudes, scenario.omega_ratios,
+                                        scenario.amplitudes, scenario.omega_ratios, timed,
                                     )  # fmt: skip
 
 
@@ -400,6 +403,10 @@ def _print_summary(run: RunDirectory, rows: list[dict[str, Any]]) -> None:
         print(
             f"{summary.state_feedback:<8} {display_name(summary.controller):<28}"
             f" {'yes' if summary.constrained else 'no':<7} {interval.mean:>12.4f}{spread:<10}"
-            f" {summary.median_step_s * 1e6:>10.1f}us {interval.n:>3}"
+            f" {_microseconds(summary.median_step_s):>12} {interval.n:>3}"
         )
     print(f"report: {run.path / 'report.md'}")
+
+
+def _microseconds(seconds: float | None) -> str:
+    return "not timed" if seconds is None else f"{seconds * 1e6:.1f}us"

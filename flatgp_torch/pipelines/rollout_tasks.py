@@ -43,6 +43,7 @@ from flatgp_torch.pipelines.run_posteriors import (
     load_inverse_posterior,
     load_run_posterior,
 )
+from flatgp_torch.pipelines.shared_queries import SharedQueries
 from flatgp_torch.report.calibration import Calibration, calibration
 from flatgp_torch.schema import to_data
 from flatgp_torch.simulation import Rollout, simulate_batch
@@ -76,7 +77,8 @@ SLACK_CONTROLLERS = ("socp",)
 class RolloutSpec:
     """One cell of the evaluation grid (``sweep``: the swept keys and values of its point;
     ``amplitudes``/``omega_ratios``: those of a plane reference, see
-    :class:`~flatgp_torch.config_plant.ReferenceConfig`)."""
+    :class:`~flatgp_torch.config_plant.ReferenceConfig`; ``timed``: whether the rollout times
+    its controller's decisions, see :func:`run_batch`)."""
 
     controller_index: int
     bounds: InputBounds
@@ -90,6 +92,7 @@ class RolloutSpec:
     sweep: tuple[tuple[str, Any], ...] = ()
     amplitudes: tuple[float, ...] | None = None
     omega_ratios: tuple[float, ...] | None = None
+    timed: bool = True
 
     def reference_spec(self) -> dict[str, Any]:
         """The reference as :func:`~flatgp_torch.pipelines.components.reference_from_config`
@@ -149,13 +152,16 @@ class ControllerBank:
     of the whole batch is integrated at once. The simulator adds no saturation of its own:
     every controller clips its input to its bounds (``Controller.compute``). The per-step
     diagnostics (including ``solve_time_s``, timed inside each controller's ``compute``) are
-    those of the rollout's own controller. Each controller carries its own CLF (:attr:`clfs`);
+    those of the rollout's own controller. Before the controllers decide, each of ``shared``
+    (:class:`~flatgp_torch.pipelines.shared_queries.SharedQueries`) queries its posterior once
+    for the states of the rollouts that read it. Each controller carries its own CLF (:attr:`clfs`);
     the simulator checks condition (7) with :attr:`clf`, which exists only while they agree.
     """
 
-    def __init__(self, controllers: list[Controller]) -> None:
+    def __init__(self, controllers: list[Controller], shared: Sequence[SharedQueries] = ()) -> None:
         self.controllers = controllers
         self.clfs = [controller.clf for controller in controllers]
+        self.shared = tuple(shared)
 
     @property
     def clf(self) -> ClfDesign:
@@ -168,10 +174,14 @@ class ControllerBank:
     def reset(self) -> None:
         for controller in self.controllers:
             controller.reset()
+        for shared in self.shared:
+            shared.reset()
 
     def compute_batch(
         self, t: float, z_hat: np.ndarray, references: list[Any]
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        for shared in self.shared:
+            shared.prepare(z_hat)
         outputs = [
             controller.compute(t, z, reference)
             for controller, z, reference in zip(self.controllers, z_hat, references, strict=True)
@@ -233,7 +243,7 @@ def _grid_fields(
         "amplitude": spec.amplitude,
         "seed": spec.seed,
         "state_feedback": spec.state_feedback,
-        **decision_fields(rollout, has_slack),
+        **decision_fields(rollout, has_slack, timed=spec.timed),
         "training_seed": spec.training_seed,
         "sweep": dict(spec.sweep) if spec.sweep else None,
     }
@@ -365,7 +375,14 @@ def _inverse(path: str) -> InversePosterior:
 
 
 def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[RolloutOutcome]:
-    """Simulate one batch (see :func:`batches`) and measure every rollout."""
+    """Simulate one batch (see :func:`batches`) and measure every rollout.
+
+    The controller of a ``timed`` spec queries its posterior itself, so its per-step time is
+    its whole decision. The controllers of the other specs that read the forward posterior
+    share one batched query per step
+    (:class:`~flatgp_torch.pipelines.shared_queries.SharedQueries`), and their rows record no
+    decision time.
+    """
     first = specs[0]
     components = _components(context.configs[first.point, first.training_seed])
     models = context.panels[first.training_seed, first.state_feedback].load()
@@ -373,16 +390,14 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
     config = components.config
     evaluation = config.evaluation
     with_ekf = first.state_feedback == "ekf"
-    bank = ControllerBank(
-        [
-            components.controller(
-                s.controller_index,
-                models.model_for(config.controllers[s.controller_index].name),
-                s.bounds,
-            )
-            for s in specs
-        ]
-    )
+    shared = SharedQueries(posterior)
+    controllers = []
+    for index, spec in enumerate(specs):
+        model = models.model_for(config.controllers[spec.controller_index].name)
+        if not spec.timed and model is posterior:
+            model = shared.row(index)
+        controllers.append(components.controller(spec.controller_index, model, spec.bounds))
+    bank = ControllerBank(controllers, [shared] if shared.has_members else [])
     references = [reference_from_config(s.reference_spec(), "evaluation.scenarios") for s in specs]
     rollouts = simulate_batch(
         components.plant,

@@ -47,15 +47,16 @@ def error_fields(magnitude: np.ndarray) -> dict[str, float]:
     }
 
 
-def decision_fields(rollout: Rollout, has_slack: bool) -> dict[str, Any]:
-    """Decision time statistics, fallbacks, CLF condition rate, saturation and slack activity."""
+def decision_fields(rollout: Rollout, has_slack: bool, *, timed: bool) -> dict[str, Any]:
+    """Decision time statistics (``None`` unless ``timed``), fallbacks, CLF condition rate,
+    saturation and slack activity."""
     times = np.asarray(rollout.diagnostics["solve_time_s"], dtype=np.float64)
     slack = np.asarray(rollout.diagnostics["slack"], dtype=np.float64) if has_slack else None
     return {
-        "step_time_median_s": float(np.median(times)),
-        "step_time_mean_s": float(np.mean(times)),
-        "step_time_std_s": float(np.std(times)),
-        "step_time_p99_s": float(np.percentile(times, 99)),
+        "step_time_median_s": float(np.median(times)) if timed else None,
+        "step_time_mean_s": float(np.mean(times)) if timed else None,
+        "step_time_std_s": float(np.std(times)) if timed else None,
+        "step_time_p99_s": float(np.percentile(times, 99)) if timed else None,
         "fallbacks": int(np.sum(rollout.diagnostics["fallback"].astype(bool))),
         "clf_condition_rate": float(np.mean(rollout.clf_condition)),
         "saturation_rate": float(np.mean(rollout.diagnostics["saturated"].astype(bool))),

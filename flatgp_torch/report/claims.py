@@ -169,7 +169,7 @@ def _time_claim(
         return _not_comparable(topic, paper, f"rows of {numerator} and {denominator}")
     ratio = top / bottom
     measured = (
-        f"{ratio:.3g}x (mean step time over all runs: {format_seconds(top)} vs "
+        f"{ratio:.3g}x (mean step time over the timed runs: {format_seconds(top)} vs "
         f"{format_seconds(bottom)})"
     )
     if holds is None:

@@ -219,7 +219,31 @@ def _error_section(table: ErrorTable, figures_dir: Path, unit: str, input_unit: 
     ]
 
 
-def _time_section(summaries: Sequence[TimeSummary], feedback: str, figures_dir: Path) -> list[str]:
+def _timing_note(rows: Sequence[Mapping[str, object]], feedback: str) -> list[str]:
+    """Which runs timed their decisions, when some did not (``evaluation.timed_rollouts``)."""
+    runs = [row for row in rows if row["state_feedback"] == feedback]
+    timed = [row for row in runs if row["step_time_median_s"] is not None]
+    if len(timed) == len(runs):
+        return []
+    pairs = sorted({(row["training_seed"], row["seed"]) for row in timed}, key=str)
+    named = "; ".join(
+        ("" if training is None else f"training seed {training}, ") + f"noise seed {noise}"
+        for training, noise in pairs
+    )
+    return [
+        f"Timed runs: {len(timed)} of {len(runs)} ({named or 'none'}; "
+        "`evaluation.timed_rollouts: first_seeds`). The other runs shared one batched posterior "
+        "query per control step between the rollouts of a batch, so their decision time is not "
+        "one controller's latency and is not recorded.",
+        "",
+    ]
+
+
+def _time_section(
+    summaries: Sequence[TimeSummary], note: Sequence[str], feedback: str, figures_dir: Path
+) -> list[str]:
+    if not summaries:
+        return list(note)
     body = []
     for s in summaries:
         interval = format_seconds(s.seed_mean.mean)
@@ -267,8 +291,9 @@ def _time_section(summaries: Sequence[TimeSummary], feedback: str, figures_dir: 
         "### Figure 2 (c): computation time per control step",
         "",
         *markdown_table([*header, "median of run medians", "worst run p99", "runs"], body),
+        *note,
         "How to read this: wall-clock time of the controller's decision per control step on "
-        "this machine. Mean and std pool every step of every run (runs of equal length); the "
+        "this machine. Mean and std pool every step of every timed run (runs of equal length); the "
         "interval is over the per-seed mean step times (none when n = 1). The chart shows the "
         "median over runs of each run's median step, whiskers from the 10th to the 90th "
         "percentile of the run medians.",
@@ -447,7 +472,12 @@ def write_report(
         for table in tables:
             if table.state_feedback == feedback:
                 lines += _error_section(table, figures_dir, unit, input_unit)
-        lines += _time_section(time_summaries(headline, feedback), feedback, figures_dir)
+        lines += _time_section(
+            time_summaries(headline, feedback),
+            _timing_note(headline, feedback),
+            feedback,
+            figures_dir,
+        )
         lines += _claims_section(measured[feedback])
         lines += guarantee_section(guarantee_summaries(headline, feedback))
         lines += _trace_section(

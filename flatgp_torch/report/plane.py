@@ -259,28 +259,47 @@ def _setting_tables(
              str(sum(r["fallbacks"] for r in group)),
              "—" if group[0]["slack_active_rate"] is None
              else f"{100 * _mean_of(group, 'slack_active_rate'):.1f}%",
-             format_seconds(float(np.median([r["step_time_median_s"] for r in group]))),
-             format_seconds(max(r["step_time_p99_s"] for r in group))]
+             *_step_times(group)]
             for c, group in by_controller.items()
         ],
     )  # fmt: skip
     return lines
 
 
+def _timed(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The rows that timed their decisions (``evaluation.timed_rollouts``)."""
+    return [row for row in rows if row["step_time_median_s"] is not None]
+
+
+def _step_times(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Median of the run medians and worst run p99 of the timed rows, or "not timed"."""
+    timed = _timed(rows)
+    if not timed:
+        return ["not timed", "not timed"]
+    return [
+        format_seconds(float(np.median([r["step_time_median_s"] for r in timed]))),
+        format_seconds(max(r["step_time_p99_s"] for r in timed)),
+    ]
+
+
 def _time_figure(
     scenarios: Mapping[PlaneScenario, Mapping[str, list[Mapping[str, Any]]]], path: Path
-) -> None:
+) -> bool:
+    """Bar chart of each controller's median step over its timed runs; ``False`` (no figure)
+    when no run was timed."""
     controllers = controller_order([c for cells in scenarios.values() for c in cells])
-    medians = [
-        float(np.median([r["step_time_median_s"] for cells in scenarios.values()
-                         for r in cells.get(c, [])]))
-        for c in controllers
-    ]  # fmt: skip
+    timed = {c: _timed([r for cells in scenarios.values() for r in cells.get(c, [])])
+             for c in controllers}  # fmt: skip
+    medians = {c: float(np.median([r["step_time_median_s"] for r in rows]))
+               for c, rows in timed.items() if rows}  # fmt: skip
+    if not medians:
+        return False
     series = [
         BarSeries(display_name(c), np.array([value * 1e6]), None, _COLORS[k % len(_COLORS)])
-        for k, (c, value) in enumerate(zip(controllers, medians, strict=True))
+        for k, (c, value) in enumerate(medians.items())
     ]
     grouped_bar_chart(path, groups=["median step"], series=series, ylabel="time per step [us]")
+    return True
 
 
 def _trace_figures(
@@ -356,7 +375,7 @@ def write_plane_report(
         lines += [f"## state_feedback = {feedback}, {setting_text(bounds)}", ""]
         lines += _setting_tables(scenarios, outputs, constraints)
         stem = _slug("time", feedback, setting_text(bounds))
-        _time_figure(scenarios, figures / f"{stem}.png")
-        lines += [f"![time per step](figures/{stem}.png)", ""]
+        if _time_figure(scenarios, figures / f"{stem}.png"):
+            lines += [f"![time per step](figures/{stem}.png)", ""]
         lines += _trace_figures(traces, setting, outputs, figures)
     return atomic_write_text(Path(run_dir) / "report.md", "\n".join(lines))

@@ -52,9 +52,10 @@ __all__ = [
     "write_results",
 ]
 
-RESULTS_SCHEMA = 2
+#: 3: the ``step_time_*`` fields may be ``None`` (a rollout that did not time its decisions).
+RESULTS_SCHEMA = 3
 #: Schema versions :func:`read_results` reads.
-READABLE_SCHEMAS = (1, 2)
+READABLE_SCHEMAS = (1, 2, 3)
 STATE_FEEDBACK = ("ekf", "true")
 
 Bounds = tuple[float | None, float | None]  # (u_min, u_max); None: no bound on that side
@@ -92,7 +93,8 @@ class ResultRow:
             bounds (``None``: no bound on that side); ``omega`` [rad/s], ``amplitude``: the
             reference; ``seed``: the noise seed; ``state_feedback``: ``"ekf"`` or ``"true"``.
         mean_abs_error, rms_error, max_abs_error: of :math:`y - y_{ref}`.
-        step_time_*: the controller's decision time per step.
+        step_time_*: the controller's decision time per step; ``None`` for a rollout that did
+            not time it (``evaluation.timed_rollouts``; schema 3).
         fallbacks: steps on which the filter fell back to its safe input.
         clf_condition_rate: share of steps meeting the CLF decrease condition.
         saturation_rate: share of steps with the input on a bound.
@@ -125,10 +127,10 @@ class ResultRow:
     mean_abs_error: float = field(metadata=NON_NEGATIVE)
     rms_error: float = field(metadata=NON_NEGATIVE)
     max_abs_error: float = field(metadata=NON_NEGATIVE)
-    step_time_median_s: float = field(metadata=NON_NEGATIVE)
-    step_time_mean_s: float = field(metadata=NON_NEGATIVE)
-    step_time_std_s: float = field(metadata=NON_NEGATIVE)
-    step_time_p99_s: float = field(metadata=NON_NEGATIVE)
+    step_time_median_s: float | None = field(metadata=NON_NEGATIVE)
+    step_time_mean_s: float | None = field(metadata=NON_NEGATIVE)
+    step_time_std_s: float | None = field(metadata=NON_NEGATIVE)
+    step_time_p99_s: float | None = field(metadata=NON_NEGATIVE)
     fallbacks: int = field(metadata=NON_NEGATIVE)
     clf_condition_rate: float = field(metadata=_RATE)
     saturation_rate: float = field(metadata=_RATE)
@@ -260,7 +262,7 @@ def _csv_cell(value: object) -> str:
 
 
 def write_results(run_dir: Path, rows: Sequence[Mapping[str, object] | ResultRow]) -> None:
-    """Write ``run_dir/results.json`` (``{"schema": 2, "rows": [...]}``) and ``results.csv``.
+    """Write ``run_dir/results.json`` (``{"schema": RESULTS_SCHEMA, "rows": [...]}``) and ``results.csv``.
 
     Both hold the same validated rows; the CSV has the columns of :data:`ROW_KEYS`, an empty
     cell for ``None``, ``true``/``false`` for booleans and JSON for a ``sweep`` mapping. Each

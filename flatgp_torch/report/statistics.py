@@ -176,13 +176,14 @@ class GuaranteeSummary:
 @dataclass(frozen=True)
 class ControllerError:
     """Mean tracking error of one controller in one (feedback, bound) setting over all its
-    scenarios, with the :func:`nested_interval`, and its median step time."""
+    scenarios, with the :func:`nested_interval`, and its median step time over its timed runs
+    (``None``: none timed)."""
 
     state_feedback: str
     controller: str
     constrained: bool
     error: SeedInterval
-    median_step_s: float
+    median_step_s: float | None
 
 
 def error_tables(rows: Sequence[Mapping[str, object]]) -> list[ErrorTable]:
@@ -234,9 +235,11 @@ def _by_controller(
 
 
 def time_summaries(rows: Sequence[Mapping[str, object]], state_feedback: str) -> list[TimeSummary]:
-    """Pooled per-step time of each (controller, bound setting) run with ``state_feedback``."""
+    """Pooled per-step time of each (controller, bound setting) run with ``state_feedback``,
+    over its timed runs (none: no summary)."""
     summaries = []
-    for (controller, constrained), group in _by_controller(validated(rows), state_feedback).items():
+    timed = [row for row in validated(rows) if row["step_time_median_s"] is not None]
+    for (controller, constrained), group in _by_controller(timed, state_feedback).items():
         means = np.array([row["step_time_mean_s"] for row in group])
         stds = np.array([row["step_time_std_s"] for row in group])
         pooled_mean = float(means.mean())
@@ -288,6 +291,12 @@ def _optional_mean(rows: Sequence[Mapping[str, object]], key: str) -> float | No
     return float(np.mean(values)) if values else None
 
 
+def _optional_median(rows: Sequence[Mapping[str, object]], key: str) -> float | None:
+    """Median of ``key`` over the rows that have it, ``None`` if none has."""
+    values = [row[key] for row in rows if row.get(key) is not None]
+    return float(np.median(values)) if values else None
+
+
 def controller_errors(rows: Sequence[Mapping[str, object]]) -> list[ControllerError]:
     """:class:`ControllerError` per (state feedback, controller, bound setting), report order."""
     clean = validated(rows)
@@ -300,7 +309,7 @@ def controller_errors(rows: Sequence[Mapping[str, object]]) -> list[ControllerEr
                     controller=controller,
                     constrained=constrained,
                     error=nested_interval(group, "mean_abs_error"),
-                    median_step_s=float(np.median([r["step_time_median_s"] for r in group])),
+                    median_step_s=_optional_median(group, "step_time_median_s"),
                 )
             )
     return summaries

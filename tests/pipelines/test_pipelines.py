@@ -27,6 +27,7 @@ from flatgp_torch.pipelines.evaluate import (
 )
 from flatgp_torch.pipelines.run_posteriors import PosteriorSet
 from flatgp_torch.pipelines.train import PosteriorCheck, split_indices
+from flatgp_torch.report.results import RESULTS_SCHEMA
 from flatgp_torch.rundir import read_manifest
 from flatgp_torch.simulation import simulate, simulate_batch
 
@@ -120,7 +121,7 @@ def test_results_are_complete_and_socp_beats_nominal_lqr(quick_runs: tuple[Path,
     _, evaluate = quick_runs
     config = load_config(QUICK)
     document = json.loads((evaluate / "results.json").read_text())
-    assert document["schema"] == 2
+    assert document["schema"] == RESULTS_SCHEMA
     rows = document["rows"]
     assert all(set(row) == set(report.ROW_KEYS) for row in rows)
     cells = {

@@ -3,9 +3,11 @@ and a rollout's result independent of the batch it runs in."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 
 import numpy as np
+import pytest
 
 from flatgp_torch.config import load_config
 from flatgp_torch.pipelines.evaluate import rollout_specs
@@ -42,15 +44,18 @@ def test_the_batches_of_a_group_hold_the_same_controller_mix() -> None:
         assert max(sizes) - min(sizes) <= 1
 
 
-def test_a_rollout_gives_the_same_row_alone_and_in_a_batch(tmp_path) -> None:
+@pytest.fixture(scope="module")
+def quick_context(tmp_path_factory):
+    """The quick config trained once, and the task context of its evaluation."""
     from flatgp_torch.cli import train_main
     from flatgp_torch.pipelines.evaluate import prepare_evaluation
-    from flatgp_torch.pipelines.rollout_tasks import PanelFiles, TaskContext, config_json, run_batch
+    from flatgp_torch.pipelines.rollout_tasks import PanelFiles, TaskContext, config_json
 
-    overrides = ["--set", f"output.runs_root={tmp_path}"]
-    assert train_main(["configs/quick.yaml", *overrides, "--out", str(tmp_path / "t")]) == 0
+    root = tmp_path_factory.mktemp("quick")
+    overrides = ["--set", f"output.runs_root={root}"]
+    assert train_main(["configs/quick.yaml", *overrides, "--out", str(root / "t")]) == 0
     config = load_config("configs/quick.yaml")
-    setup = prepare_evaluation(config, tmp_path / "t" / "posterior.safetensors")
+    setup = prepare_evaluation(config, root / "t" / "posterior.safetensors")
     context = TaskContext(
         configs={key: config_json(variant) for key, variant in setup.configs.items()},
         panels={
@@ -59,6 +64,13 @@ def test_a_rollout_gives_the_same_row_alone_and_in_a_batch(tmp_path) -> None:
             for feedback in config.evaluation.state_feedback
         },
     )
+    return config, setup, context
+
+
+def test_a_rollout_gives_the_same_row_alone_and_in_a_batch(quick_context) -> None:
+    from flatgp_torch.pipelines.rollout_tasks import run_batch
+
+    config, setup, context = quick_context
     specs = [s for s in rollout_specs(config, tuple(setup.posteriors)) if s.state_feedback == "ekf"]
     together = run_batch(context, specs[:3])
     for spec, outcome in zip(specs[:3], together, strict=True):
@@ -66,3 +78,43 @@ def test_a_rollout_gives_the_same_row_alone_and_in_a_batch(tmp_path) -> None:
         for key, value in alone.row.items():
             if not key.startswith("step_time"):
                 assert np.array_equal(value, outcome.row[key]) or value == outcome.row[key], key
+
+
+def test_first_seeds_times_the_first_training_seed_and_noise_seed_of_each_entry() -> None:
+    config = load_config("configs/quadrotor_1d.yaml")
+    assert config.evaluation.timed_rollouts == "first_seeds"
+    specs = list(rollout_specs(config, training_seeds=(3, 1, 2)))
+    for spec in specs:
+        entry = config.controllers[spec.controller_index]
+        first_seed = (entry.seeds or config.evaluation.seeds)[0]
+        assert spec.timed == (spec.training_seed == 3 and spec.seed == first_seed), spec
+    timed = Counter(s.controller_index for s in specs if s.timed)
+    assert set(timed.values()) == {16}  # 2 bounds x 4 omegas x (EKF seed 0, true state)
+    every = dataclasses.replace(config.evaluation, timed_rollouts="all")
+    config_all = dataclasses.replace(config, evaluation=every)
+    assert all(s.timed for s in rollout_specs(config_all, training_seeds=(3, 1)))
+
+
+def test_untimed_rollouts_decide_as_timed_ones_and_record_no_time(quick_context) -> None:
+    """Untimed rollouts share one batched query per step: every non-timing field of their rows
+    equals the timed rows' to rounding, and their step times are None."""
+    from flatgp_torch.pipelines.rollout_tasks import run_batch
+
+    config, setup, context = quick_context
+    specs = [
+        dataclasses.replace(spec, timed=True)
+        for spec in rollout_specs(config, tuple(setup.posteriors))
+        if spec.state_feedback == "ekf" and spec.bounds is not None
+    ]
+    assert {config.controllers[s.controller_index].name for s in specs} >= {"socp", "closed_form"}
+    timed = run_batch(context, specs)
+    untimed = run_batch(context, [dataclasses.replace(spec, timed=False) for spec in specs])
+    for a, b in zip(timed, untimed, strict=True):
+        for key, value in a.row.items():
+            if key.startswith("step_time"):
+                assert value > 0.0 and b.row[key] is None, key
+            elif isinstance(value, float):
+                assert b.row[key] == pytest.approx(value, rel=1e-7, abs=1e-12), key
+            else:
+                assert b.row[key] == value, key
+        np.testing.assert_allclose(b.trace.u, a.trace.u, rtol=0, atol=1e-8)

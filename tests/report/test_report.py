@@ -264,3 +264,16 @@ def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> Non
     assert "| warnings |" not in text  # not repeated as a context item
     plain = report.write_report(tmp_path / "b", rows, [], {"warnings": []}).read_text()
     assert "## Warnings" not in plain
+
+
+def test_the_time_section_names_the_timed_runs(tmp_path: Path) -> None:
+    times = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+    rows = [
+        row if row["seed"] == min(SEEDS) else {**row, **dict.fromkeys(times)}
+        for row in synthetic_rows()
+    ]
+    timed = sum(row["seed"] == min(SEEDS) for row in rows)
+    markdown = report.write_report(tmp_path, rows, [], {}).read_text(encoding="utf-8")
+    assert f"Timed runs: {timed} of {len(rows)} (noise seed {min(SEEDS)};" in markdown
+    everything = report.write_report(tmp_path / "all", synthetic_rows(), [], {}).read_text()
+    assert "Timed runs:" not in everything

@@ -80,6 +80,31 @@ def test_time_summary_pools_every_step() -> None:
     assert summary.runs == 6
 
 
+UNTIMED = dict.fromkeys(
+    ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+)
+
+
+def test_time_summaries_use_the_timed_runs_only() -> None:
+    timed = [
+        make_row(seed=0, omega=w, step_time_mean_s=1e-4 * (1 + k)) for k, w in enumerate(OMEGAS)
+    ]
+    untimed = [make_row(seed=s, omega=w, **UNTIMED) for s in (1, 2) for w in OMEGAS]
+    (summary,) = result_statistics.time_summaries(timed + untimed, "true")
+    (alone,) = result_statistics.time_summaries(timed, "true")
+    assert summary == alone and summary.runs == len(OMEGAS)
+    assert result_statistics.time_summaries(untimed, "true") == []
+    errors = {e.controller: e for e in result_statistics.controller_errors(timed + untimed)}
+    every = timed + [make_row(seed=s, omega=w) for s in (1, 2) for w in OMEGAS]
+    (all_timed,) = result_statistics.controller_errors(every)
+    assert errors["socp"].error == all_timed.error  # the tracking error still uses every run
+    assert errors["socp"].median_step_s == pytest.approx(
+        float(np.median([r["step_time_median_s"] for r in timed]))
+    )
+    (nothing,) = result_statistics.controller_errors(untimed[:1])
+    assert nothing.median_step_s is None
+
+
 def test_guarantee_summaries() -> None:
     summaries = result_statistics.guarantee_summaries(synthetic_rows(), "true")
     (socp,) = [s for s in summaries if s.controller == "socp" and s.constrained]

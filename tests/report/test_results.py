@@ -20,7 +20,7 @@ def test_results_json_and_csv_round_trip(tmp_path: Path) -> None:
     rows[0]["mean_abs_error"] = np.float64(0.125)
     results.write_results(tmp_path, rows)
     payload = json.loads((tmp_path / "results.json").read_text())
-    assert payload["schema"] == 2
+    assert payload["schema"] == results.RESULTS_SCHEMA
     assert payload["rows"][0]["seed"] == 7 and payload["rows"][0]["mean_abs_error"] == 0.125
     assert payload["rows"][1:] == [{**row, **NEW_FIELDS} for row in rows[1:]]
     assert results.read_results(tmp_path) == payload["rows"]
@@ -147,7 +147,7 @@ NEW_FIELDS = {
 def test_schema_2_fields_round_trip_and_schema_1_files_are_read(tmp_path: Path) -> None:
     swept = make_row(training_seed=4, sweep={"lqr.R": 0.5}, slack_active_rate=0.25)
     results.write_results(tmp_path, [swept])
-    assert json.loads((tmp_path / "results.json").read_text())["schema"] == 2
+    assert json.loads((tmp_path / "results.json").read_text())["schema"] == results.RESULTS_SCHEMA
     (row,) = results.read_results(tmp_path)
     assert row["sweep"] == {"lqr.R": 0.5} and row["training_seed"] == 4
     with open(tmp_path / "results.csv", newline="") as handle:
@@ -158,6 +158,21 @@ def test_schema_2_fields_round_trip_and_schema_1_files_are_read(tmp_path: Path) 
 
 
 def test_read_results_rejects_other_schema(tmp_path: Path) -> None:
-    (tmp_path / "results.json").write_text(json.dumps({"schema": 3, "rows": []}))
-    with pytest.raises(ValueError, match=r"schema \(1, 2\)"):
+    (tmp_path / "results.json").write_text(json.dumps({"schema": 4, "rows": []}))
+    with pytest.raises(ValueError, match=r"schema \(1, 2, 3\)"):
         results.read_results(tmp_path)
+
+
+def test_schema_3_rows_without_decision_times_round_trip(tmp_path: Path) -> None:
+    """A rollout that did not time its decisions (``evaluation.timed_rollouts``) has ``None``
+    step times; a negative one is still refused."""
+    times = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+    untimed = make_row(**dict.fromkeys(times))
+    results.write_results(tmp_path, [untimed, make_row(seed=1)])
+    (row, timed) = results.read_results(tmp_path)
+    assert all(row[key] is None for key in times)
+    assert all(isinstance(timed[key], float) for key in times)
+    with open(tmp_path / "results.csv", newline="") as handle:
+        assert next(csv.DictReader(handle))["step_time_median_s"] == ""
+    with pytest.raises(ValueError, match="step_time_p99_s"):
+        results.validate_rows([make_row(step_time_p99_s=-1.0)])
