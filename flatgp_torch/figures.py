@@ -34,9 +34,11 @@ __all__ = [
     "BandPanel",
     "BarSeries",
     "Line",
+    "LinePanel",
     "XYSeries",
     "band_panels",
     "grouped_bar_chart",
+    "line_panels",
     "line_plot",
     "path_plot",
     "xy_panels",
@@ -78,18 +80,18 @@ _LEGEND_ROWS = 12
 _LEGEND_COLUMN_WIDTH = 2.0
 
 
-def _side_legend(fig: Figure, *axes: Any) -> None:
+def _side_legend(fig: Figure, *axes: Any, beside: Any = None) -> None:
     """One legend of every label of ``axes`` (once each, the first axes' style) to the right of
-    the last, where it hides no curve, in columns of at most :data:`_LEGEND_ROWS` entries (so
-    that it never outgrows the figure's height); the figure widens by
-    :data:`_LEGEND_COLUMN_WIDTH` per extra column."""
+    ``beside`` (default: the last of ``axes``), where it hides no curve, in columns of at most
+    :data:`_LEGEND_ROWS` entries (so that it never outgrows the figure's height); the figure
+    widens by :data:`_LEGEND_COLUMN_WIDTH` per extra column."""
     entries: dict[str, Any] = {}
     for ax in axes:
         handles, labels = ax.get_legend_handles_labels()
         for label, handle in zip(labels, handles, strict=True):
             entries.setdefault(label, handle)
     columns = max(1, math.ceil(len(entries) / _LEGEND_ROWS))
-    axes[-1].legend(
+    (axes[-1] if beside is None else beside).legend(
         list(entries.values()), list(entries), fontsize="small", loc="upper left",
         bbox_to_anchor=(1.01, 1.0), ncol=columns,
     )  # fmt: skip
@@ -163,6 +165,17 @@ def grouped_bar_chart(
     return _save(fig, path)
 
 
+@dataclass(frozen=True)
+class LinePanel:
+    """One panel of :func:`line_panels`: ``lines`` over time, optionally a dashed ``reference``
+    and horizontal ``bounds``."""
+
+    lines: Sequence[Line]
+    ylabel: str
+    reference: Line | None = None
+    bounds: Sequence[float] = ()
+
+
 def line_plot(
     path: Path,
     *,
@@ -172,38 +185,51 @@ def line_plot(
     bounds: Sequence[float] = (),
     title: str = "",
 ) -> Path:
-    """Plot ``lines`` over time, optionally a dashed ``reference`` and horizontal ``bounds``.
+    """Plot ``lines`` over time, optionally a dashed ``reference`` and horizontal ``bounds``
+    (:func:`line_panels` of one panel)."""
+    return line_panels(path, [LinePanel(lines, ylabel, reference, tuple(bounds))], title=title)
 
-    The y-range follows the curves: a bound far outside them (more than half their span away)
-    is not drawn but named in the legend, so that small inputs stay readable. The legend sits
-    to the right of the axes, where it hides no curve.
+
+def line_panels(path: Path, panels: Sequence[LinePanel], *, title: str = "") -> Path:
+    """The ``panels`` stacked on one time axis, one legend (every label once) beside them.
+
+    A panel's y-range follows its curves: a bound far outside them (more than half their span
+    away) is not drawn but named in the legend, so that small inputs stay readable. The legend
+    sits to the right of the axes, where it hides no curve.
     """
-    if not lines:
-        raise ValueError("lines: need at least one Line")
-    fig = Figure(figsize=(9.0, 3.4))
-    ax = fig.add_subplot()
-    if reference is not None:
+    if not panels or any(not panel.lines for panel in panels):
+        raise ValueError("lines: need at least one Line in every panel")
+    fig = Figure(figsize=(9.0, 1.0 + 2.4 * len(panels)))
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, panel in zip(axes, panels, strict=True):
+        _draw_lines(ax, panel)
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        axes[0].set_title(title)
+    _side_legend(fig, *axes, beside=axes[0])
+    return _save(fig, path)
+
+
+def _draw_lines(ax: Any, panel: LinePanel) -> None:
+    """One :class:`LinePanel` on ``ax`` (bounds off the curves' range named, not drawn)."""
+    if panel.reference is not None:
+        reference = panel.reference
         ax.plot(reference.t, reference.y, "--", color=reference.color, label=reference.label)
-    for line in lines:
+    for line in panel.lines:
         ax.plot(line.t, line.y, color=line.color, label=line.label, linewidth=1.2)
-    values = np.concatenate([line.y for line in lines])
+    values = np.concatenate([line.y for line in panel.lines])
     values = values[np.isfinite(values)]
     low, high = (float(values.min()), float(values.max())) if values.size else (0.0, 0.0)
     margin = 0.5 * max(high - low, 1e-9)
-    shown = [b for b in bounds if low - margin <= b <= high + margin]
-    hidden = [b for b in bounds if b not in shown]
+    shown = [b for b in panel.bounds if low - margin <= b <= high + margin]
+    hidden = [b for b in panel.bounds if b not in shown]
     for k, bound in enumerate(shown):
         ax.axhline(bound, color="black", linestyle=":", label="input bound" if k == 0 else None)
     if hidden:
         names = ", ".join(f"{b:g}" for b in hidden)
         ax.plot([], [], color="black", linestyle=":", label=f"input bound {names} (off the axis)")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    _side_legend(fig, ax)
+    ax.set_ylabel(panel.ylabel)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
 
 
 @dataclass(frozen=True)

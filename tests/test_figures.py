@@ -23,6 +23,11 @@ def test_figure_functions_reject_inconsistent_data(tmp_path: Path) -> None:
         )
     with pytest.raises(ValueError, match="lines: need at least one Line"):
         figures.line_plot(tmp_path / "b.png", lines=[], ylabel="u")
+    one = figures.LinePanel([figures.Line("u", np.zeros(2), np.zeros(2), "k")], "u")
+    with pytest.raises(ValueError, match="lines: need at least one Line in every panel"):
+        figures.line_panels(tmp_path / "c.png", [one, figures.LinePanel([], "e")])
+    with pytest.raises(ValueError, match="lines: need at least one Line"):
+        figures.line_panels(tmp_path / "c.png", [])
     assert list(tmp_path.iterdir()) == []
 
 
@@ -43,10 +48,19 @@ def test_figures_are_png_and_tolerate_missing_bars_and_far_bounds(tmp_path: Path
             ylabel="u",
         ),
     ]
+    lines = [figures.Line("u", t, np.sin(t), "tab:red"), figures.Line("v", t, t, "tab:blue")]
+    stacked = figures.line_panels(
+        tmp_path / "panels.png",
+        [figures.LinePanel(lines, "y"), figures.LinePanel(lines[:1], "u", bounds=(-1.0, 100.0))],
+        title="three on one time axis",
+    )
+    single = imread(paths[1])
+    assert imread(stacked).shape[0] > 1.5 * single.shape[0]  # two panels, one above the other
+    paths.append(stacked)
     for path in paths:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert imread(path).ndim == 3
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bars.png", "lines.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bars.png", "lines.png", "panels.png"]
 
 
 def test_many_series_get_a_legend_in_columns_that_fits_the_figure(tmp_path: Path) -> None:

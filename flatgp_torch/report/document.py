@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from flatgp_torch.atomic import atomic_write_text
-from flatgp_torch.figures import BarSeries, Line, grouped_bar_chart, line_plot
+from flatgp_torch.figures import BarSeries, Line, LinePanel, grouped_bar_chart, line_panels
 from flatgp_torch.report.claims import Claim, claims, verdict_table
 from flatgp_torch.report.context import context_section, training_section, warnings_section
 from flatgp_torch.report.evidence import (
@@ -331,35 +331,35 @@ def _trace_section(
         stem = f"{feedback}_{_slug(bounds)}_A{amplitude:g}_w{omega:g}"
         title = f"A = {amplitude:g}, ω = {omega:g}, {bounds_text(bounds, input_unit)} ({feedback})"
         first = chosen[0]
-        line_plot(
-            figures_dir / f"tracking_{stem}.png",
-            lines=[
-                Line(display_name(tr.controller), tr.t, tr.y, _color(tr.controller, order))
-                for tr in chosen
+        colors = [_color(tr.controller, order) for tr in chosen]
+        names = [display_name(tr.controller) for tr in chosen]
+        line_panels(
+            figures_dir / f"trace_{stem}.png",
+            [
+                LinePanel(
+                    [
+                        Line(n, tr.t, tr.y, c)
+                        for n, tr, c in zip(names, chosen, colors, strict=True)
+                    ],
+                    "y",
+                    reference=Line("y_ref", first.t, first.y_ref, "black"),
+                ),
+                LinePanel(
+                    [
+                        Line(n, tr.t, tr.y - tr.y_ref, c)
+                        for n, tr, c in zip(names, chosen, colors, strict=True)
+                    ],
+                    "y - y_ref",
+                ),
+                LinePanel(
+                    [
+                        Line(n, tr.t, tr.u, c)
+                        for n, tr, c in zip(names, chosen, colors, strict=True)
+                    ],
+                    f"u [{input_unit}]" if input_unit else "u",
+                    bounds=[b for b in bounds or () if b is not None],
+                ),
             ],
-            reference=Line("y_ref", first.t, first.y_ref, "black"),
-            ylabel="y",
-            title=title,
-        )
-        line_plot(
-            figures_dir / f"error_{stem}.png",
-            lines=[
-                Line(
-                    display_name(tr.controller), tr.t, tr.y - tr.y_ref, _color(tr.controller, order)
-                )
-                for tr in chosen
-            ],
-            ylabel="tracking error y - y_ref",
-            title=title,
-        )
-        line_plot(
-            figures_dir / f"input_{stem}.png",
-            lines=[
-                Line(display_name(tr.controller), tr.t, tr.u, _color(tr.controller, order))
-                for tr in chosen
-            ],
-            bounds=[b for b in bounds or () if b is not None],
-            ylabel=f"u [{input_unit}]" if input_unit else "u",
             title=title,
         )
         seeds = ", ".join(
@@ -370,16 +370,14 @@ def _trace_section(
         body.append(
             [
                 f"{scenario_text((amplitude, omega))}, {bounds_text(bounds, input_unit)}",
-                f"[tracking](figures/tracking_{stem}.png)",
-                f"[error](figures/error_{stem}.png)",
-                f"[input](figures/input_{stem}.png)",
+                f"[y, y - y_ref, u](figures/trace_{stem}.png)",
                 seeds,
             ]
         )
     return [
         "### Tracking and input plots",
         "",
-        *markdown_table(["scenario", "y vs y_ref", "y - y_ref", "u", "seed shown"], body),
+        *markdown_table(["scenario", "plot", "seed shown"], body),
     ]
 
 

@@ -163,8 +163,8 @@ def test_figures_exist_and_are_png(written_report: tuple[Path, str]) -> None:
         "fig2a_error_true_unbounded.png",
         "fig2b_error_true_u-15_15.png",
         "fig2c_time_true.png",
-        "tracking_true_unbounded_A0.2_w0.3.png",
-        "input_true_u-15_15_A0.2_w0.3.png",
+        "trace_true_unbounded_A0.2_w0.3.png",
+        "trace_true_u-15_15_A0.2_w0.3.png",
         "fig2c_time_ekf.png",
     }
     assert expected <= on_disk
