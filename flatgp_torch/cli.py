@@ -29,6 +29,7 @@ from types import FrameType
 from typing import Any, NoReturn, TextIO
 
 from flatgp_torch import config as config_module
+from flatgp_torch.execution.allocator import retain_freed_memory
 from flatgp_torch.rundir import ERROR_FILE, RunDirectory, RunKind
 
 __all__ = [
@@ -148,7 +149,10 @@ def _fail(prog: str, message: object) -> int:
 
 
 def _execute(prog: str, run: RunDirectory, body: Callable[[], object], debug: bool) -> int:
-    """Run ``body`` in the claimed run directory and record how it ended."""
+    """Run ``body`` in the claimed run directory (keeping freed memory in this process, as the
+    workers do: :func:`~flatgp_torch.execution.allocator.retain_freed_memory`) and record how it
+    ended."""
+    retain_freed_memory()
     try:
         with _pipe_safe_stdout():
             body()

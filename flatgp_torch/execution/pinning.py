@@ -17,6 +17,8 @@ import signal
 
 from threadpoolctl import threadpool_limits
 
+from flatgp_torch.execution.allocator import retain_freed_memory
+
 SINGLE_THREAD_ENV: dict[str, str] = {
     name: "1"
     for name in (
@@ -40,10 +42,13 @@ def pin_threads() -> None:
 
 
 def init_pool_worker() -> None:
-    """Initializer of a local pool worker: pin threads and leave Ctrl-C to the parent.
+    """Initializer of a local pool worker: pin threads, keep freed memory
+    (:func:`~flatgp_torch.execution.allocator.retain_freed_memory`) and leave Ctrl-C to the
+    parent.
 
     The terminal delivers SIGINT to the whole process group; the parent cancels the run and
     terminates its workers, so a worker ignores it rather than dying with its own traceback.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     pin_threads()
+    retain_freed_memory()

@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from types import ModuleType
 from typing import Any
 
+from flatgp_torch.execution.allocator import retain_freed_memory
 from flatgp_torch.execution.chunks import (
     Chunk,
     TaskFailed,
@@ -45,6 +46,7 @@ def import_ray() -> ModuleType:
 
 def _pinned_chunk(fn: Callable[[Any], Any], chunk: Chunk) -> list[Any]:
     pin_threads()
+    retain_freed_memory()
     return run_chunk(fn, chunk)
 
 
