@@ -312,6 +312,16 @@ def _claims_section(measured: Sequence[Claim]) -> list[str]:
     ]
 
 
+def _curves(
+    chosen: Sequence[Trace], order: Sequence[str], values: Callable[[Trace], np.ndarray]
+) -> list[Line]:
+    """One curve of ``values`` per trace, in report order and colours."""
+    return [
+        Line(display_name(tr.controller), tr.t, values(tr), _color(tr.controller, order))
+        for tr in chosen
+    ]
+
+
 def _trace_section(
     traces: Sequence[Trace], feedback: str, figures_dir: Path, input_unit: str
 ) -> list[str]:
@@ -331,31 +341,18 @@ def _trace_section(
         stem = f"{feedback}_{_slug(bounds)}_A{amplitude:g}_w{omega:g}"
         title = f"A = {amplitude:g}, ω = {omega:g}, {bounds_text(bounds, input_unit)} ({feedback})"
         first = chosen[0]
-        colors = [_color(tr.controller, order) for tr in chosen]
-        names = [display_name(tr.controller) for tr in chosen]
+
         line_panels(
             figures_dir / f"trace_{stem}.png",
             [
                 LinePanel(
-                    [
-                        Line(n, tr.t, tr.y, c)
-                        for n, tr, c in zip(names, chosen, colors, strict=True)
-                    ],
+                    _curves(chosen, order, lambda tr: tr.y),
                     "y",
-                    reference=Line("y_ref", first.t, first.y_ref, "black"),
+                    Line("y_ref", first.t, first.y_ref, "black"),
                 ),
+                LinePanel(_curves(chosen, order, lambda tr: tr.y - tr.y_ref), "y - y_ref"),
                 LinePanel(
-                    [
-                        Line(n, tr.t, tr.y - tr.y_ref, c)
-                        for n, tr, c in zip(names, chosen, colors, strict=True)
-                    ],
-                    "y - y_ref",
-                ),
-                LinePanel(
-                    [
-                        Line(n, tr.t, tr.u, c)
-                        for n, tr, c in zip(names, chosen, colors, strict=True)
-                    ],
+                    _curves(chosen, order, lambda tr: tr.u),
                     f"u [{input_unit}]" if input_unit else "u",
                     bounds=[b for b in bounds or () if b is not None],
                 ),
