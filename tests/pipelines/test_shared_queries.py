@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from flatgp_torch.gp.export import export_posterior
+from flatgp_torch.gp.multi_output_posterior import MultiOutputPosterior
 from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.pipelines.shared_queries import SharedQueries
 from tests.helpers.gp_models import gpytorch_predict, make_model
@@ -92,3 +93,24 @@ def test_only_rows_that_queried_and_have_finite_states_are_batched(posterior, rn
     shared.reset()  # a new rollout: every row again
     shared.prepare(_states(rng, 4))
     assert counting.calls[-1] == (4, 3)
+
+
+def test_a_multi_output_posterior_s_rows_are_its_own_affine_forms(tmp_path, rng) -> None:
+    """p = 2 outputs of m = 2 inputs: each row is ``c (p, m + 1)``, ``Sigma (p, m + 1, m + 1)``
+    as the multi-output posterior gives it for that state alone."""
+    outputs = []
+    for k in range(2):
+        model = make_model(np.random.default_rng(10 + k), n=3, m=2, N=50)
+        outputs.append(load_posterior(export_posterior(model, tmp_path / f"p{k}.safetensors")))
+    posterior = MultiOutputPosterior(outputs)
+    shared = SharedQueries(posterior)
+    rows = [shared.row(i) for i in range(5)]
+    assert rows[0].num_outputs == 2 and rows[0].num_inputs == 2
+    z_hat = _states(rng, 5)
+    shared.prepare(z_hat)
+    for row, z in zip(rows, z_hat, strict=True):
+        c, sigma = row.affine_form(z)
+        c_one, sigma_one = posterior.affine_form(z)
+        assert c.shape == (2, 3) and sigma.shape == (2, 3, 3)
+        np.testing.assert_allclose(c, c_one, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(sigma, sigma_one, rtol=1e-9, atol=1e-12)
