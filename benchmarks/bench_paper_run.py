@@ -37,10 +37,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from flatgp_torch.cli import evaluate_main, train_main  # noqa: E402
-from flatgp_torch.report.results import read_results  # noqa: E402
+from flatgp_torch.report.results import STEP_TIME_KEYS, read_results  # noqa: E402
 
 CONFIGS = ("configs/quadrotor_1d.yaml", "configs/quadrotor_1d_drag3.yaml")
-WALL_CLOCK = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+WALL_CLOCK = STEP_TIME_KEYS
 TARGET_S = 300.0
 
 

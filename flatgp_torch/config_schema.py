@@ -380,10 +380,10 @@ class EvaluationConfig:
     from ``s`` (:func:`flatgp_torch.pipelines.rollout_tasks.initial_states`).
     ``timed_rollouts`` ``"all"``: every rollout times its controller's decisions, each
     controller querying the posterior itself; ``"first_seeds"``: only the rollouts of the first
-    training seed and the first noise seed (of each controller entry) are timed, and the other
-    rollouts of a batch share one batched posterior query per step
-    (:mod:`flatgp_torch.pipelines.shared_queries`: the same decisions to rounding, at a
-    fraction of the cost) and record no decision time.
+    training seed and the first noise seed (of each controller entry) are timed; the others
+    record no decision time, and those whose controller reads the forward GP share one batched
+    posterior query per step (:mod:`flatgp_torch.pipelines.shared_queries`: the same decisions
+    to rounding, at a fraction of the cost).
     """
 
     scenarios: tuple[ScenarioConfig, ...] = field(default=(ScenarioConfig(),), metadata=NON_EMPTY)

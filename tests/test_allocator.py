@@ -9,6 +9,7 @@ import resource
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -46,9 +47,23 @@ _PROBE = textwrap.dedent(
 )
 
 
+REPO = Path(__file__).resolve().parents[1]
+
+
 def _probe(mode: str) -> tuple[str, int]:
+    """Run the probe in a fresh interpreter with glibc's defaults (no ``MALLOC_*`` tuning)."""
+    env = {
+        key: value
+        for key, value in os.environ.items()
+        if not key.startswith("MALLOC_") and key != "GLIBC_TUNABLES"
+    }
     done = subprocess.run(
-        [sys.executable, "-c", _PROBE, mode], capture_output=True, text=True, check=True
+        [sys.executable, "-c", _PROBE, mode],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=REPO,
+        env=env,
     )
     applied, faults = done.stdout.split()
     return applied, int(faults)

@@ -17,14 +17,17 @@ training one seed of ``configs/quadrotor_1d.yaml``     13.5-13.9 s      12.3-12.
 
 :func:`retain_freed_memory` fixes ``M_MMAP_THRESHOLD`` at :data:`MMAP_THRESHOLD_BYTES` and
 ``M_TRIM_THRESHOLD`` at :data:`TRIM_THRESHOLD_BYTES`, so a process keeps up to that much freed
-heap for its next allocations. The execution layer calls it in every worker it starts and
-the command-line programs in their own process; a library user's process is left alone. It
-does nothing where the C library is not glibc (or has no ``mallopt``).
+heap for its next allocations. The execution layer calls it in every worker it starts (for
+the Ray backend: in the worker processes of the cluster, which keep the setting for their
+life) and the command-line programs in their own process; a library user's own process is left
+alone. It does nothing where the C library is not glibc, has no ``mallopt`` or cannot be
+loaded, and reports ``False`` where glibc refuses a value (a 32-bit build caps the mmap
+threshold below 32 MiB).
 """
 
 from __future__ import annotations
 
-import ctypes
+import functools
 import platform
 
 __all__ = ["MMAP_THRESHOLD_BYTES", "TRIM_THRESHOLD_BYTES", "retain_freed_memory"]
@@ -39,14 +42,18 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 
 
+@functools.cache
 def retain_freed_memory() -> bool:
     """Keep freed memory in this process (module docstring); whether glibc accepted both
-    settings (``False`` on another C library)."""
+    settings (``False`` on another C library). Once per process: later calls return the first
+    answer."""
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
     try:
-        mallopt = ctypes.CDLL("libc.so.6").mallopt
-    except (OSError, AttributeError):
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt  # the C library the interpreter already runs on
+    except (ImportError, OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     mmap = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)

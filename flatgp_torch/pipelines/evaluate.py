@@ -20,7 +20,8 @@ Each rollout gives one result row (keys: :data:`flatgp_torch.report.ROW_KEYS`):
     \text{max\_abs\_error} = \max_t |y_t - y^{ref}_t|,
 
 the per-step decision time statistics (median, mean, std, 99th percentile of the controller's
-``solve_time_s``), the number of fallbacks, the fraction of steps at which the CLF decrease
+``solve_time_s``; ``None`` for a rollout that ``evaluation.timed_rollouts`` does not time), the
+number of fallbacks, the fraction of steps at which the CLF decrease
 condition (7) held on the true plant, the fraction of steps with the input on a bound, the
 share of steps with an active CLF slack (filters with a slack) and the input's total variation
 and RMS step (:func:`~flatgp_torch.pipelines.rollout_tasks.rollout_row`). A training run with

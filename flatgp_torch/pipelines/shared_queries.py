@@ -12,14 +12,16 @@ states, and the controller of rollout ``i`` holds ``shared.row(i)``, a posterior
 ``affine_form(z)`` returns row ``i`` of that batch when ``z`` is the state the bank gave for
 ``i``, and queries the posterior itself otherwise (another state, a step the bank did not
 prepare). Either way the controller gets the posterior's affine form at ``z``; the batched
-product sums in another order than the single query, so the two agree to rounding (about
-:math:`10^{-12}` relative, tested). A step batches the rows that queried at the step before
-(every row, at the first step), so a controller that never queries (the nominal LQR) costs
-nothing, and a row whose state is not finite (its controller does not decide) is left out.
+product sums in another order than the single query, so the two agree to rounding (tested to
+:math:`10^{-12}` in :math:`c` and :math:`10^{-9}` in :math:`\Sigma`, relative). A step batches
+the rows that queried at the step before (every row, at the first step), so a controller that
+never queries (the nominal LQR) costs one row of the first step's batch only, and a row whose
+state is not finite (its controller does not decide) is left out.
 
 A controller's decision time then no longer contains its query, only a share of the batch's,
-so it is not one controller's latency: rollouts that share queries record no decision time
-(``evaluation.timed_rollouts``, :func:`~flatgp_torch.pipelines.rollout_tasks.run_batch`).
+so it is not one controller's latency: the rollouts that are not timed share queries
+(``evaluation.timed_rollouts``, :func:`~flatgp_torch.pipelines.rollout_tasks.run_batch`) and
+record no decision time.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@ r"""The paper's Section V claims: the measured number and a verdict per claim an
 
 Error changes are relative: :math:`100\,(\bar e_a / \bar e_b - 1)` percent, where
 :math:`\bar e` averages the per-scenario mean errors over the scenarios both controllers ran.
-Time ratios divide the mean step times pooled over every run of each controller (both bound
-settings, weighted by the number of runs). The paper timed its SOCP and QP with a generic conic
+Time ratios divide the mean step times pooled over every timed run of each controller (both
+bound settings, weighted by the number of runs; ``evaluation.timed_rollouts``). The paper timed its SOCP and QP with a generic conic
 solver, so the time claims compare the cvxpy + Clarabel pair (labels :data:`GENERIC_SOLVER`);
 the exact 1-D solvers are reported as *fast path* rows (not in the paper).
 

@@ -31,6 +31,7 @@ from flatgp_torch.report.evidence import (
     learned_model_section,
     seed_count_note,
     sweep_section,
+    timing_note,
 )
 from flatgp_torch.report.labels import (
     bounds_sort_key,
@@ -219,31 +220,12 @@ def _error_section(table: ErrorTable, figures_dir: Path, unit: str, input_unit: 
     ]
 
 
-def _timing_note(rows: Sequence[Mapping[str, object]], feedback: str) -> list[str]:
-    """Which runs timed their decisions, when some did not (``evaluation.timed_rollouts``)."""
-    runs = [row for row in rows if row["state_feedback"] == feedback]
-    timed = [row for row in runs if row["step_time_median_s"] is not None]
-    if len(timed) == len(runs):
-        return []
-    pairs = sorted({(row["training_seed"], row["seed"]) for row in timed}, key=str)
-    named = "; ".join(
-        ("" if training is None else f"training seed {training}, ") + f"noise seed {noise}"
-        for training, noise in pairs
-    )
-    return [
-        f"Timed runs: {len(timed)} of {len(runs)} ({named or 'none'}; "
-        "`evaluation.timed_rollouts: first_seeds`). The other runs shared one batched posterior "
-        "query per control step between the rollouts of a batch, so their decision time is not "
-        "one controller's latency and is not recorded.",
-        "",
-    ]
-
-
 def _time_section(
     summaries: Sequence[TimeSummary], note: Sequence[str], feedback: str, figures_dir: Path
 ) -> list[str]:
+    heading = ["### Figure 2 (c): computation time per control step", ""]
     if not summaries:
-        return list(note)
+        return [*heading, *note] if note else []
     body = []
     for s in summaries:
         interval = format_seconds(s.seed_mean.mean)
@@ -288,8 +270,7 @@ def _time_section(
     )
     header = ["controller", "bounds", "mean ± std per step", "mean over seeds (95% interval)"]
     return [
-        "### Figure 2 (c): computation time per control step",
-        "",
+        *heading,
         *markdown_table([*header, "median of run medians", "worst run p99", "runs"], body),
         *note,
         "How to read this: wall-clock time of the controller's decision per control step on "
@@ -469,7 +450,7 @@ def write_report(
                 lines += _error_section(table, figures_dir, unit, input_unit)
         lines += _time_section(
             time_summaries(headline, feedback),
-            _timing_note(headline, feedback),
+            timing_note(headline, feedback),
             feedback,
             figures_dir,
         )

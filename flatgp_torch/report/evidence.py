@@ -26,6 +26,7 @@ from flatgp_torch.figures import XYSeries, xy_panels, xy_plot
 from flatgp_torch.report.calibration import COVERAGE_SCALES, nominal_level
 from flatgp_torch.report.labels import controller_order, display_name, plural
 from flatgp_torch.report.markdown import cell_text, table
+from flatgp_torch.report.results import is_timed
 from flatgp_torch.report.statistics import GuaranteeSummary
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "learned_model_section",
     "seed_count_note",
     "sweep_section",
+    "timing_note",
 ]
 
 #: One colour per series (matplotlib's ten "tab" colours), repeating only beyond ten.
@@ -331,3 +333,28 @@ def seed_count_note(rows: Sequence[Mapping[str, object]]) -> list[str]:
                 "entry)."
             )
     return ["Runs per controller (EKF in the loop):", "", *notes, ""] if notes else []
+
+
+def timing_note(rows: Sequence[Mapping[str, object]], feedback: str) -> list[str]:
+    """Which runs with ``feedback`` timed their decisions, when some did not
+    (``evaluation.timed_rollouts: first_seeds``); nothing when every run was timed."""
+    runs = [row for row in rows if row["state_feedback"] == feedback]
+    timed = [row for row in runs if is_timed(row)]
+    if len(timed) == len(runs):
+        return []
+    pairs = sorted(
+        {(row.get("training_seed"), row["seed"]) for row in timed},
+        key=lambda pair: (-1 if pair[0] is None else pair[0], pair[1]),
+    )
+    named = "; ".join(
+        ("" if training is None else f"training seed {training}, ") + f"noise seed {noise}"
+        for training, noise in pairs
+    )
+    return [
+        f"Timed runs: {len(timed)} of {len(runs)} ({named or 'none'}; "
+        "`evaluation.timed_rollouts: first_seeds`). The other runs were not timed: those of "
+        "controllers that read the forward GP shared one batched posterior query per control "
+        "step between the rollouts of a batch, so their decision time would not be one "
+        "controller's latency.",
+        "",
+    ]

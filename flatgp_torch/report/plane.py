@@ -26,9 +26,10 @@ import numpy as np
 from flatgp_torch.atomic import atomic_write_text
 from flatgp_torch.figures import BarSeries, Line, XYSeries, grouped_bar_chart, line_plot, path_plot
 from flatgp_torch.report.context import context_section, training_section, warnings_section
+from flatgp_torch.report.evidence import timing_note
 from flatgp_torch.report.labels import controller_order, display_name, format_seconds
 from flatgp_torch.report.markdown import table
-from flatgp_torch.report.results import STATE_FEEDBACK, ChannelBounds
+from flatgp_torch.report.results import STATE_FEEDBACK, ChannelBounds, is_timed
 from flatgp_torch.report.statistics import SeedInterval, nested_interval
 
 __all__ = ["PlaneTrace", "plane_verdicts", "scenario_of", "setting_text", "write_plane_report"]
@@ -268,7 +269,7 @@ def _setting_tables(
 
 def _timed(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     """The rows that timed their decisions (``evaluation.timed_rollouts``)."""
-    return [row for row in rows if row["step_time_median_s"] is not None]
+    return [row for row in rows if is_timed(row)]
 
 
 def _step_times(rows: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -295,8 +296,13 @@ def _time_figure(
     if not medians:
         return False
     series = [
-        BarSeries(display_name(c), np.array([value * 1e6]), None, _COLORS[k % len(_COLORS)])
-        for k, (c, value) in enumerate(medians.items())
+        BarSeries(
+            display_name(c),
+            np.array([value * 1e6]),
+            None,
+            _COLORS[controllers.index(c) % len(_COLORS)],
+        )
+        for c, value in medians.items()
     ]
     grouped_bar_chart(path, groups=["median step"], series=series, ylabel="time per step [us]")
     return True
@@ -374,6 +380,10 @@ def write_plane_report(
         feedback, bounds = setting
         lines += [f"## state_feedback = {feedback}, {setting_text(bounds)}", ""]
         lines += _setting_tables(scenarios, outputs, constraints)
+        setting_rows = [
+            row for cells in scenarios.values() for runs in cells.values() for row in runs
+        ]
+        lines += timing_note(setting_rows, feedback)
         stem = _slug("time", feedback, setting_text(bounds))
         if _time_figure(scenarios, figures / f"{stem}.png"):
             lines += [f"![time per step](figures/{stem}.png)", ""]

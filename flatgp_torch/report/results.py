@@ -36,12 +36,14 @@ __all__ = [
     "RESULTS_SCHEMA",
     "ROW_KEYS",
     "STATE_FEEDBACK",
+    "STEP_TIME_KEYS",
     "Bounds",
     "ChannelBounds",
     "ResultRow",
     "Scenario",
     "ValidatedRows",
     "check_bounds",
+    "is_timed",
     "make_row",
     "parse_rows",
     "read_results",
@@ -57,6 +59,8 @@ RESULTS_SCHEMA = 3
 #: Schema versions :func:`read_results` reads.
 READABLE_SCHEMAS = (1, 2, 3)
 STATE_FEEDBACK = ("ekf", "true")
+#: The decision-time fields of a row: all set, or all ``None`` (an untimed rollout).
+STEP_TIME_KEYS = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
 
 Bounds = tuple[float | None, float | None]  # (u_min, u_max); None: no bound on that side
 #: Per-input bounds of a multi-input row: one ``(u_min, u_max)`` or ``None`` (unbounded) per input.
@@ -152,6 +156,11 @@ class ResultRow:
     constraint_slack_active_rates: tuple[float, ...] | None = field(default=None, metadata=_RATES)
 
     def __post_init__(self) -> None:
+        times = [getattr(self, key) for key in STEP_TIME_KEYS]
+        if any(value is None for value in times) and any(value is not None for value in times):
+            raise SchemaError(
+                "step_time_median_s", f"the fields {list(STEP_TIME_KEYS)} are all set or all None"
+            )
         if self.input_bounds is None:
             check_bounds("", self.constrained, self.u_min, self.u_max)
             return
@@ -177,6 +186,11 @@ class ResultRow:
 
 
 ROW_KEYS: tuple[str, ...] = tuple(f.name for f in fields(ResultRow))
+
+
+def is_timed(row: Mapping[str, object]) -> bool:
+    """Whether the row's rollout timed its decisions (its ``step_time_*`` fields are set)."""
+    return row["step_time_median_s"] is not None
 
 
 def make_row(values: Mapping[str, object], where: str = "row") -> ResultRow:

@@ -36,6 +36,7 @@ from flatgp_torch.report.results import (
     STATE_FEEDBACK,
     Bounds,
     Scenario,
+    is_timed,
     scenario_key,
     validated,
 )
@@ -238,7 +239,7 @@ def time_summaries(rows: Sequence[Mapping[str, object]], state_feedback: str) ->
     """Pooled per-step time of each (controller, bound setting) run with ``state_feedback``,
     over its timed runs (none: no summary)."""
     summaries = []
-    timed = [row for row in validated(rows) if row["step_time_median_s"] is not None]
+    timed = [row for row in validated(rows) if is_timed(row)]
     for (controller, constrained), group in _by_controller(timed, state_feedback).items():
         means = np.array([row["step_time_mean_s"] for row in group])
         stds = np.array([row["step_time_std_s"] for row in group])

@@ -13,7 +13,7 @@ from flatgp_torch.data import TrainingData
 from flatgp_torch.gp.posterior import load_posterior
 from flatgp_torch.gp.posterior_file import read_posterior_file
 from flatgp_torch.pipelines.provenance import experiment_metadata
-from flatgp_torch.report.results import read_results
+from flatgp_torch.report.results import STEP_TIME_KEYS, read_results
 
 REPO = Path(__file__).resolve().parents[2]
 QUICK = REPO / "configs" / "quick.yaml"
@@ -26,7 +26,7 @@ SMALL = [
     "evaluation.duration=1.0",
     "evaluation.scenarios=[{kind: t_sin, amplitude: 0.2, omegas: [0.5]}]",
 ]
-WALL_CLOCK = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+WALL_CLOCK = STEP_TIME_KEYS
 
 
 def _options(root: Path, *extra: str) -> list[str]:

@@ -67,11 +67,16 @@ def quick_context(tmp_path_factory):
     return config, setup, context
 
 
-def test_a_rollout_gives_the_same_row_alone_and_in_a_batch(quick_context) -> None:
+@pytest.mark.parametrize("timed", [True, False], ids=["timed", "shared queries"])
+def test_a_rollout_gives_the_same_row_alone_and_in_a_batch(quick_context, timed) -> None:
     from flatgp_torch.pipelines.rollout_tasks import run_batch
 
     config, setup, context = quick_context
-    specs = [s for s in rollout_specs(config, tuple(setup.posteriors)) if s.state_feedback == "ekf"]
+    specs = [
+        dataclasses.replace(s, timed=timed)
+        for s in rollout_specs(config, tuple(setup.posteriors))
+        if s.state_feedback == "ekf"
+    ]
     together = run_batch(context, specs[:3])
     for spec, outcome in zip(specs[:3], together, strict=True):
         (alone,) = run_batch(context, [spec])
@@ -95,10 +100,22 @@ def test_first_seeds_times_the_first_training_seed_and_noise_seed_of_each_entry(
     assert all(s.timed for s in rollout_specs(config_all, training_seeds=(3, 1)))
 
 
-def test_untimed_rollouts_decide_as_timed_ones_and_record_no_time(quick_context) -> None:
+def test_untimed_rollouts_decide_as_timed_ones_and_record_no_time(
+    quick_context, monkeypatch
+) -> None:
     """Untimed rollouts share one batched query per step: every non-timing field of their rows
     equals the timed rows' to rounding, and their step times are None."""
+    from flatgp_torch.pipelines import shared_queries
     from flatgp_torch.pipelines.rollout_tasks import run_batch
+
+    batched: list[int] = []
+    prepare = shared_queries.SharedQueries.prepare
+
+    def counting_prepare(self, z_hat):
+        prepare(self, z_hat)
+        batched.append(len(self._prepared))
+
+    monkeypatch.setattr(shared_queries.SharedQueries, "prepare", counting_prepare)
 
     config, setup, context = quick_context
     specs = [
@@ -108,7 +125,11 @@ def test_untimed_rollouts_decide_as_timed_ones_and_record_no_time(quick_context)
     ]
     assert {config.controllers[s.controller_index].name for s in specs} >= {"socp", "closed_form"}
     timed = run_batch(context, specs)
+    assert batched == []  # timed rollouts query the posterior themselves
     untimed = run_batch(context, [dataclasses.replace(spec, timed=False) for spec in specs])
+    readers = sum(config.controllers[s.controller_index].name != "nominal_lqr" for s in specs)
+    readers -= sum(config.controllers[s.controller_index].name == "robust_lqr" for s in specs)
+    assert batched and max(batched[1:]) == readers  # one batch for every forward-GP reader
     for a, b in zip(timed, untimed, strict=True):
         for key, value in a.row.items():
             if key.startswith("step_time"):

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from flatgp_torch import report
-from flatgp_torch.report.labels import display_name
+from flatgp_torch.report.labels import display_name, format_seconds
 from flatgp_torch.report.plane import PlaneTrace, setting_text
+from flatgp_torch.report.results import STEP_TIME_KEYS
 
 CONTROLLERS = {"nominal_lqr": "nominal_lqr", "socp": "socp", "socp_clarabel": "socp"}
 SCENARIOS = (("circle", 0.5, 0.5), ("figure_eight", 0.5, 0.5))
@@ -193,3 +194,38 @@ def test_verdict_compares_every_socp_entry_with_the_nominal_lqr(
         assert float(cells[4]) == pytest.approx(socp, rel=1e-3)
         assert float(cells[5]) == pytest.approx(nominal, rel=1e-3)
         assert cells[7] == ("SOCP better" if socp < nominal else "nominal LQR better")
+
+
+def test_untimed_rows_are_left_out_of_the_times_and_named(tmp_path: Path) -> None:
+    """Rows of later noise seeds without decision times: the time columns use the first
+    seed's rows only, and each setting says which runs were timed."""
+    cells = [
+        (c, s, b, seed) for c in CONTROLLERS for s in SCENARIOS for b in SETTINGS for seed in SEEDS
+    ]
+    times = STEP_TIME_KEYS
+    rows = [
+        row if row["seed"] == SEEDS[0] else {**row, **dict.fromkeys(times)}
+        for row in (_row(*cell) for cell in cells)
+    ]
+    context = {
+        "config": "planar",
+        "warnings": [],
+        "multi_output": {
+            "flat_outputs": ["x", "z"],
+            "num_inputs": 2,
+            "controller_names": CONTROLLERS,
+            "state_constraints": CONSTRAINTS,
+        },
+    }
+    text = report.write_report(tmp_path, rows, [], context).read_text()
+    assert text.count("Timed runs: ") == len(SETTINGS)
+    assert f"(noise seed {SEEDS[0]}; " in text
+    controller = next(iter(CONTROLLERS))
+    timed = [
+        r
+        for r in rows
+        if r["seed"] == SEEDS[0] and r["controller"] == controller and not r["constrained"]
+    ]
+    median = format_seconds(float(np.median([r["step_time_median_s"] for r in timed])))
+    block = _section(text, "### Guarantees and time per control step", setting_text(None))
+    assert median in _cells(block, display_name(controller))

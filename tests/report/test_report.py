@@ -15,6 +15,7 @@ import pytest
 from matplotlib.image import imread
 
 from flatgp_torch import report
+from flatgp_torch.report.results import STEP_TIME_KEYS
 from flatgp_torch.report.statistics import SeedInterval
 from tests.helpers.result_rows import (
     BASE_ERROR,
@@ -267,7 +268,7 @@ def test_warnings_come_first_and_only_when_there_are_some(tmp_path: Path) -> Non
 
 
 def test_the_time_section_names_the_timed_runs(tmp_path: Path) -> None:
-    times = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+    times = STEP_TIME_KEYS
     rows = [
         row if row["seed"] == min(SEEDS) else {**row, **dict.fromkeys(times)}
         for row in synthetic_rows()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from flatgp_torch.report import statistics as result_statistics
+from flatgp_torch.report.results import STEP_TIME_KEYS
 from tests.helpers.result_rows import (
     OMEGAS,
     SEEDS,
@@ -80,9 +81,7 @@ def test_time_summary_pools_every_step() -> None:
     assert summary.runs == 6
 
 
-UNTIMED = dict.fromkeys(
-    ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
-)
+UNTIMED = dict.fromkeys(STEP_TIME_KEYS)
 
 
 def test_time_summaries_use_the_timed_runs_only() -> None:

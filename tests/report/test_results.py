@@ -166,7 +166,7 @@ def test_read_results_rejects_other_schema(tmp_path: Path) -> None:
 def test_schema_3_rows_without_decision_times_round_trip(tmp_path: Path) -> None:
     """A rollout that did not time its decisions (``evaluation.timed_rollouts``) has ``None``
     step times; a negative one is still refused."""
-    times = ("step_time_median_s", "step_time_mean_s", "step_time_std_s", "step_time_p99_s")
+    times = results.STEP_TIME_KEYS
     untimed = make_row(**dict.fromkeys(times))
     results.write_results(tmp_path, [untimed, make_row(seed=1)])
     (row, timed) = results.read_results(tmp_path)
@@ -176,3 +176,5 @@ def test_schema_3_rows_without_decision_times_round_trip(tmp_path: Path) -> None
         assert next(csv.DictReader(handle))["step_time_median_s"] == ""
     with pytest.raises(ValueError, match="step_time_p99_s"):
         results.validate_rows([make_row(step_time_p99_s=-1.0)])
+    with pytest.raises(ValueError, match="all set or all None"):
+        results.validate_rows([make_row(step_time_p99_s=None)])
