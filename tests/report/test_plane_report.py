@@ -20,6 +20,16 @@ SCENARIOS = (("circle", 0.5, 0.5), ("figure_eight", 0.5, 0.5))
 SETTINGS = (None, [None, [-0.26, 0.26]])
 CONSTRAINTS = [{"a": [1.0, 0, 0, 0, 0, 0], "b": 0.55, "epsilon": 0.05}]
 SEEDS = (0, 1)
+CONTEXT = {
+    "config": "planar",
+    "warnings": [],
+    "multi_output": {
+        "flat_outputs": ["x", "z"],
+        "num_inputs": 2,
+        "controller_names": CONTROLLERS,
+        "state_constraints": CONSTRAINTS,
+    },
+}
 
 
 def _row(controller: str, scenario: tuple, bounds: list | None, seed: int) -> dict:
@@ -84,18 +94,8 @@ def written(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict],
     ]
     rows = [_row(*cell) for cell in cells]
     traces = [_trace(*cell) for cell in cells]
-    context = {
-        "config": "planar",
-        "warnings": [],
-        "multi_output": {
-            "flat_outputs": ["x", "z"],
-            "num_inputs": 2,
-            "controller_names": CONTROLLERS,
-            "state_constraints": CONSTRAINTS,
-        },
-    }
     report.write_results(run, rows)
-    report.write_report(run, rows, traces, context)
+    report.write_report(run, rows, traces, CONTEXT)
     stored = json.loads((run / "results.json").read_text())["rows"]
     return run, stored, (run / "report.md").read_text()
 
@@ -207,17 +207,7 @@ def test_untimed_rows_are_left_out_of_the_times_and_named(tmp_path: Path) -> Non
         row if row["seed"] == SEEDS[0] else {**row, **dict.fromkeys(times)}
         for row in (_row(*cell) for cell in cells)
     ]
-    context = {
-        "config": "planar",
-        "warnings": [],
-        "multi_output": {
-            "flat_outputs": ["x", "z"],
-            "num_inputs": 2,
-            "controller_names": CONTROLLERS,
-            "state_constraints": CONSTRAINTS,
-        },
-    }
-    text = report.write_report(tmp_path, rows, [], context).read_text()
+    text = report.write_report(tmp_path, rows, [], CONTEXT).read_text()
     assert text.count("Timed runs: ") == len(SETTINGS)
     assert f"(noise seed {SEEDS[0]}; " in text
     controller = next(iter(CONTROLLERS))
