@@ -69,11 +69,10 @@ class SharedQueries:
             return
         states = np.asarray(z_hat, dtype=np.float64)[wanted]
         finite = np.isfinite(states).all(axis=1)
-        if not finite.all():
-            wanted = [index for index, ok in zip(wanted, finite.tolist(), strict=True) if ok]
-            states = states[finite]
-            if not wanted:
-                return
+        wanted = [index for index, ok in zip(wanted, finite.tolist(), strict=True) if ok]
+        if not wanted:
+            return
+        states = states[finite]
         c, sigma = self.posterior.affine_form(states)
         for position, (index, state) in enumerate(zip(wanted, states.tolist(), strict=True)):
             self._prepared[index] = (state, AffineForm(c[position], sigma[position]))
