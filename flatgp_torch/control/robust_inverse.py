@@ -58,19 +58,15 @@ import numpy as np
 from flatgp_torch.control.clf import ClfDesign, ClfTerms
 from flatgp_torch.control.controller_base import Controller, Decision, check_nominal
 from flatgp_torch.control.ratio_bound import DEFAULT_CAP, ratio_bound
+from flatgp_torch.control.robust_settings import DEFAULT_DELTA, RobustSettings
 from flatgp_torch.systems.base import FlatSystem
 
 __all__ = [
-    "DEFAULT_DELTA",
     "InverseModel",
     "InverseRobustLQR",
     "InverseRobustStep",
-    "RobustInverseSettings",
     "inverse_robust_step",
 ]
-
-#: The paper's failure probability :math:`\delta` of the bound.
-DEFAULT_DELTA = 0.05
 
 
 class InverseModel(Protocol):
@@ -80,41 +76,6 @@ class InverseModel(Protocol):
     def noise_variance(self) -> float: ...
 
     def predict(self, z: Any, v: Any) -> Any: ...
-
-
-@dataclass(frozen=True)
-class RobustInverseSettings:
-    r"""Tuning of the robust LQR of [5].
-
-    Attributes:
-        delta: failure probability, the bound holds with probability :math:`\sqrt{1 - \delta}`.
-        max_bound: the cap :math:`c_0` of the bound.
-        boundary_layer: :math:`\varepsilon` of :math:`\mathrm{clip}(w / \varepsilon, -1, 1)`;
-            0 is the authors' :math:`\mathrm{sign}(w)`.
-    """
-
-    delta: float = DEFAULT_DELTA
-    max_bound: float = DEFAULT_CAP
-    boundary_layer: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.delta < 1.0:
-            raise ValueError(f"delta must lie in (0, 1), got {self.delta!r}")
-        if not (math.isfinite(self.max_bound) and self.max_bound > 0.0):
-            raise ValueError(f"max_bound must be finite and > 0, got {self.max_bound!r}")
-        if not (math.isfinite(self.boundary_layer) and self.boundary_layer >= 0.0):
-            raise ValueError(f"boundary_layer must be finite and >= 0, got {self.boundary_layer!r}")
-
-    @property
-    def probability(self) -> float:
-        r""":math:`\sqrt{1 - \delta}`."""
-        return math.sqrt(1.0 - self.delta)
-
-    def direction(self, w: float) -> float:
-        r""":math:`\varsigma(w)`: :math:`\mathrm{sign}(w)` or :math:`\mathrm{clip}(w/\varepsilon, -1, 1)`."""
-        if self.boundary_layer > 0.0:
-            return min(max(w / self.boundary_layer, -1.0), 1.0)
-        return math.copysign(1.0, w) if w != 0.0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -140,7 +101,7 @@ class InverseRobustStep:
 
 
 def inverse_robust_step(
-    inverse: InverseModel, z: Any, v_des: float, w: float, settings: RobustInverseSettings
+    inverse: InverseModel, z: Any, v_des: float, w: float, settings: RobustSettings
 ) -> InverseRobustStep:
     """The commanded flat input of [5] at flat state ``z`` (module docstring)."""
     p = inverse.predict(z, v_des)
@@ -192,7 +153,7 @@ class InverseRobustLQR(Controller):
                 f"{type(posterior).__name__}"
             )
         self.posterior, self.nominal = posterior, check_nominal(nominal)
-        self.settings = RobustInverseSettings(delta, max_bound, boundary_layer)
+        self.settings = RobustSettings(delta, max_bound, boundary_layer)
 
     def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
         step = inverse_robust_step(self.posterior, z, terms.v_nom, terms.w, self.settings)

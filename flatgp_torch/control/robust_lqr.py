@@ -20,12 +20,13 @@ from flatgp_torch.control.controller_base import (
     Diagnostics,
     Posterior,
     check_nominal,
-    check_positive,
     check_posterior,
     posterior_inputs,
     query_affine_form,
 )
+from flatgp_torch.control.ratio_bound import DEFAULT_CAP
 from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
+from flatgp_torch.control.robust_settings import DEFAULT_DELTA, RobustSettings
 from flatgp_torch.systems.base import FlatSystem
 
 __all__ = ["RobustLQR"]
@@ -49,8 +50,9 @@ class RobustLQR(Controller):
     :mod:`flatgp_torch.control.robust`). :math:`\varsigma(w) = \mathrm{sign}(w)` as in the
     authors' implementation; ``boundary_layer`` :math:`\varepsilon > 0` replaces it by
     :math:`\mathrm{clip}(w / \varepsilon, -1, 1)` to avoid chattering. The input is saturated
-    under bounds. Diagnostics add ``bound`` (:math:`c`), ``bound_coverage``, ``v_rob`` and
-    ``mu``; a bound that does not reach the probability within ``max_bound`` is used at
+    under bounds (settings: :class:`~flatgp_torch.control.robust_settings.RobustSettings`).
+    Diagnostics add ``bound`` (:math:`c`), ``bound_coverage``, ``bound_attained``, ``v_rob``
+    and ``mu``; a bound that does not reach the probability within ``max_bound`` is used at
     ``max_bound`` and flagged as a fallback.
 
     One input and one flat output only (a ValueError otherwise): :math:`c` is a bound on the
@@ -69,27 +71,15 @@ class RobustLQR(Controller):
         nominal: FlatSystem,
         clf: ClfDesign,
         input_bounds: tuple[float, float] | None = None,
-        delta: float = 0.05,
-        max_bound: float = 100.0,
+        delta: float = DEFAULT_DELTA,
+        max_bound: float = DEFAULT_CAP,
         boundary_layer: float = 0.0,
     ) -> None:
         posterior = check_posterior(posterior)
         super().__init__(clf, input_bounds, posterior_inputs(posterior, clf))
         self.posterior = posterior
         self.nominal = check_nominal(nominal)
-        if not 0.0 < delta < 1.0:
-            raise ValueError(f"delta must lie in (0, 1), got {delta!r}")
-        self.delta = float(delta)
-        self.probability = math.sqrt(1.0 - self.delta)
-        self.max_bound = check_positive("max_bound", max_bound)
-        if not (math.isfinite(boundary_layer) and boundary_layer >= 0.0):
-            raise ValueError(f"boundary_layer must be finite and >= 0, got {boundary_layer!r}")
-        self.boundary_layer = float(boundary_layer)
-
-    def _direction(self, w: float) -> float:
-        if self.boundary_layer > 0.0:
-            return min(max(w / self.boundary_layer, -1.0), 1.0)
-        return float(np.sign(w))
+        self.settings = RobustSettings(delta, max_bound, boundary_layer)
 
     def decide(self, z: np.ndarray, terms: ClfTerms) -> Decision:
         v_des = terms.v_nom
@@ -107,15 +97,20 @@ class RobustLQR(Controller):
         prediction = FlatInputPrediction.from_affine_form(
             form, u=u_mean, nominal_beta=beta_hat, v_target=v_des
         )
-        direction = self._direction(terms.w)
+        settings = self.settings
+        direction = settings.direction(terms.w)
         bound = flat_input_error_bound(
-            prediction, direction=direction, probability=self.probability, max_bound=self.max_bound
+            prediction,
+            direction=direction,
+            probability=settings.probability,
+            max_bound=settings.max_bound,
         )
         v_rob = -bound.value * direction
         v = v_des + mu + v_rob
         extras: Diagnostics = {
             "bound": bound.value,
             "bound_coverage": bound.coverage,
+            "bound_attained": bound.attained,
             "v_rob": v_rob,
             "mu": mu,
         }

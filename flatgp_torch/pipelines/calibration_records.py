@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from flatgp_torch.pipelines.rollout_tasks import RolloutOutcome
+from flatgp_torch.pipelines.rollout_tasks import BoundCheck, RolloutOutcome
 from flatgp_torch.report.calibration import COVERAGE_SCALES
 
 __all__ = [
@@ -89,21 +89,23 @@ def calibration_record(
 
 
 def bound_coverage_record(outcomes: Sequence[RolloutOutcome]) -> list[dict[str, Any]]:
-    """Per controller with a bound and state feedback: mean coverage of its bound on the true
-    plant over its rollouts, and the probability the bound was computed for."""
-    groups: dict[tuple[str, str], list[RolloutOutcome]] = {}
+    """Per controller with a bound and state feedback: the mean coverage of its bound on the
+    true plant over its rollouts (and the worst rollout's), the mean share of steps with the
+    bound at its cap, and the probability the bound was computed for."""
+    groups: dict[tuple[str, str], list[BoundCheck]] = {}
     for outcome in outcomes:
-        if outcome.bound_coverage is not None:
+        if outcome.bound is not None:
             key = (outcome.row["controller"], outcome.row["state_feedback"])
-            groups.setdefault(key, []).append(outcome)
+            groups.setdefault(key, []).append(outcome.bound)
     return [
         {
             "controller": controller,
             "state_feedback": feedback,
             "rollouts": len(group),
-            "coverage": float(np.mean([o.bound_coverage for o in group])),
-            "worst_rollout": float(min(o.bound_coverage for o in group)),
-            "probability": group[0].bound_probability,
+            "coverage": float(np.mean([check.coverage for check in group])),
+            "worst_rollout": float(min(check.coverage for check in group)),
+            "at_cap": float(np.mean([check.at_cap for check in group])),
+            "probability": group[0].probability,
         }
         for (controller, feedback), group in groups.items()
     ]

@@ -25,17 +25,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from flatgp_torch.config import ConfigError, ExperimentConfig
-from flatgp_torch.control.robust_inverse import (
-    InverseModel,
-    RobustInverseSettings,
-    inverse_robust_step,
-)
+from flatgp_torch.control.robust_inverse import InverseModel, inverse_robust_step
+from flatgp_torch.control.robust_settings import RobustSettings
 from flatgp_torch.pipelines.components import Components
 
 __all__ = ["inverse_check", "robust_settings"]
 
 
-def robust_settings(config: ExperimentConfig) -> RobustInverseSettings:
+def robust_settings(config: ExperimentConfig) -> RobustSettings:
     """The settings of the first ``robust_lqr`` entry of ``config`` (the paper's if none).
 
     Raises:
@@ -44,10 +41,10 @@ def robust_settings(config: ExperimentConfig) -> RobustInverseSettings:
     for index, entry in enumerate(config.controllers):
         if entry.name == "robust_lqr":
             try:
-                return RobustInverseSettings(**entry.params)
+                return RobustSettings(**entry.params)
             except (TypeError, ValueError) as error:
                 raise ConfigError(f"controllers.{index}.params", str(error)) from None
-    return RobustInverseSettings()
+    return RobustSettings()
 
 
 def inverse_check(

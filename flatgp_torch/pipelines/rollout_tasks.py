@@ -10,12 +10,14 @@ them per config and file, so a worker pays for them once. A task returns one :cl
 Beyond the tracking metrics of :func:`rollout_row`, each rollout measures the posterior's
 calibration along its own trajectory: :func:`flatgp_torch.report.calibration.calibration` of
 :math:`\mu, \sigma` at the true flat states and applied inputs against the plant's true flat
-input. A controller with a flat-input error bound :math:`c_t` (diagnostics ``bound``,
-``v_rob``: the robust LQR) also gets its empirical coverage on the true plant,
+input. A controller with a flat-input error bound :math:`c_t` (the two robust LQRs:
+diagnostics ``bound``, ``v_rob``, ``bound_attained``) also gets its :class:`BoundCheck`: the
+empirical coverage on the true plant,
 
 .. math:: \frac1T \sum_t \mathbb 1\big[|\psi(z_t, u_t) - (v_{des,t} + v_{rob,t})| \le c_t\big],
 
-to compare with the probability :math:`\sqrt{1-\delta}` it was computed for.
+to compare with the probability :math:`\sqrt{1-\delta}` it was computed for, and the share of
+steps at which :math:`c_t` sat at its cap :math:`c_0` (a capped bound covers trivially often).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from flatgp_torch.config import ExperimentConfig, from_dict, to_dict
 from flatgp_torch.config_plant import InputBounds
 from flatgp_torch.control.clf import ClfDesign
 from flatgp_torch.control.controllers import Controller
+from flatgp_torch.control.robust_settings import RobustSettings
 from flatgp_torch.gp.inverse_posterior import InversePosterior
 from flatgp_torch.gp.posterior import AffinePosterior
 from flatgp_torch.pipelines.components import Components, build_components, reference_from_config
@@ -51,13 +54,14 @@ from flatgp_torch.simulation import Rollout, simulate_batch
 __all__ = [
     "BATCH_SIZE",
     "SLACK_CONTROLLERS",
+    "BoundCheck",
     "ControllerBank",
     "PanelFiles",
     "RolloutOutcome",
     "RolloutSpec",
     "TaskContext",
     "batches",
-    "bound_coverage",
+    "bound_check",
     "initial_states",
     "multi_output_row",
     "plane_trace",
@@ -134,14 +138,31 @@ class TaskContext:
 
 
 @dataclass(frozen=True)
+class BoundCheck:
+    r"""A robust controller's flat-input bound over one rollout on the true plant.
+
+    Attributes:
+        coverage: share of steps with :math:`|\psi(z_t, u_t) - (v_{des,t} + v_{rob,t})| \le
+            c_t` (module docstring).
+        at_cap: share of steps whose bound did not reach its probability and was used at the
+            cap :math:`c_0` (``bound_attained`` false).
+        probability: the probability :math:`\sqrt{1 - \delta}` the bound was computed for.
+    """
+
+    coverage: float
+    at_cap: float
+    probability: float
+
+
+@dataclass(frozen=True)
 class RolloutOutcome:
-    """The row, the trace and the trajectory calibration of one rollout."""
+    """The row, the trace and the trajectory calibration of one rollout, and the bound check
+    of a robust controller."""
 
     row: dict[str, Any]
     trace: report.Trace
     calibration: Calibration
-    bound_coverage: float | None = None
-    bound_probability: float | None = None
+    bound: BoundCheck | None = None
 
 
 class ControllerBank:
@@ -429,23 +450,30 @@ def run_batch(context: TaskContext, specs: Sequence[RolloutSpec]) -> list[Rollou
                 row,
                 plotted,
                 calibration(mean, np.sqrt(var), rollout.v_true),
-                bound_coverage(rollout),
-                getattr(controller, "probability", None),
+                bound_check(rollout, controller),
             )
         )
     return outcomes
 
 
-def bound_coverage(rollout: Rollout) -> float | None:
-    """Share of steps whose true flat input lies within the controller's bound of its target
-    (module docstring); ``None`` for a controller without a bound."""
+def bound_check(rollout: Rollout, controller: Controller) -> BoundCheck | None:
+    """The :class:`BoundCheck` of a rollout of a robust controller (one with
+    :class:`~flatgp_torch.control.robust_settings.RobustSettings` and the diagnostics ``bound``,
+    ``v_rob``, ``bound_attained``), over the steps with a finite bound; ``None`` otherwise."""
+    settings = getattr(controller, "settings", None)
     diagnostics = rollout.diagnostics
-    if "bound" not in diagnostics or "v_rob" not in diagnostics:
+    if not isinstance(settings, RobustSettings) or "bound" not in diagnostics:
         return None
     bound = np.asarray(diagnostics["bound"], dtype=np.float64)
-    if not np.any(np.isfinite(bound)):  # the key of another controller of the same batch
+    valid = np.isfinite(bound)
+    if not np.any(valid):
         return None
     target = np.asarray(diagnostics["v_des"], dtype=np.float64) + np.asarray(
         diagnostics["v_rob"], dtype=np.float64
     )
-    return float(np.mean(np.abs(rollout.v_true - target) <= bound))
+    attained = np.asarray(diagnostics["bound_attained"], dtype=np.float64)
+    return BoundCheck(
+        coverage=float(np.mean(np.abs(rollout.v_true - target)[valid] <= bound[valid])),
+        at_cap=float(np.mean(attained[valid] == 0.0)),
+        probability=settings.probability,
+    )

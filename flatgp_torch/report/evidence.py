@@ -280,12 +280,14 @@ def guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
 
 
 def bound_coverage_section(records: Sequence[Mapping[str, object]]) -> list[str]:
-    """Empirical coverage of each robust controller's flat-input bound on the true plant."""
+    """Empirical coverage of each robust controller's flat-input bound on the true plant, and
+    how often the bound sat at its cap."""
     if not records:
         return []
     body = [
         [display_name(str(r["controller"])), str(r["state_feedback"]), cell_text(r["rollouts"]),
-         _percent(r["coverage"]), _percent(r["worst_rollout"]), _percent(r["probability"])]
+         _percent(r["coverage"]), _percent(r["worst_rollout"]), _percent(r.get("at_cap")),
+         _percent(r["probability"])]
         for r in records
     ]  # fmt: skip
     return [
@@ -293,7 +295,10 @@ def bound_coverage_section(records: Sequence[Mapping[str, object]]) -> list[str]
         "",
         "How to read this: the share of control steps at which the true flat input lay within "
         "the controller's bound c of its target v_des + v_rob (mean over rollouts and the worst "
-        "rollout), against the probability the bound was computed for.",
+        "rollout), against the probability the bound was computed for; and the share of steps "
+        "at which no bound up to the cap c0 reached that probability, so that c was the cap "
+        "(mean over rollouts). A bound at its cap covers because it is wide, not because the "
+        "posterior is calibrated.",
         "",
         *table(
             [
@@ -302,6 +307,7 @@ def bound_coverage_section(records: Sequence[Mapping[str, object]]) -> list[str]
                 "rollouts",
                 "coverage: mean",
                 "worst rollout",
+                "c at the cap c0",
                 "target probability",
             ],
             body,

@@ -320,7 +320,9 @@ def test_robust_lqr_bound_covers_the_flat_input_error_under_posterior_samples(
     posterior = PlantPosterior(plant, sigma, offset=(0.3, -1.0))
     controller = RobustLQR(posterior, nominal, clf, delta=0.05)
     samples = 200_000
-    tolerance = 4.0 * math.sqrt(controller.probability * (1 - controller.probability) / samples)
+    tolerance = 4.0 * math.sqrt(
+        controller.settings.probability * (1 - controller.settings.probability) / samples
+    )
     for t, z in zip(*_random_states(rng, reference, 5), strict=True):
         u, info = controller.compute(t, z, reference)
         assert info["status"] == "ok"
@@ -328,11 +330,11 @@ def test_robust_lqr_bound_covers_the_flat_input_error_under_posterior_samples(
         alpha, beta = rng.multivariate_normal(c, sigma, size=samples).T
         v = alpha + beta * u  # the plant's flat input under posterior samples of psi
         eta = v - (info["v_des"] + info["v_rob"])
-        assert np.mean(np.abs(eta) <= info["bound"]) >= controller.probability - tolerance
+        assert np.mean(np.abs(eta) <= info["bound"]) >= controller.settings.probability - tolerance
         # robust CLF decrease: 2 w (v - v_nom) <= 0 whenever |eta| <= c
         w = float(clf.w(clf.error(z, reference.flat(t, 3)[0])))
         decrease = np.mean(2.0 * w * (v - info["v_des"]) <= 0.0)
-        assert decrease >= controller.probability - tolerance
+        assert decrease >= controller.settings.probability - tolerance
 
 
 def test_robust_lqr_boundary_layer_scales_the_robust_term(plant, nominal, clf, reference):

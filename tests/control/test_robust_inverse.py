@@ -12,11 +12,8 @@ from hypothesis import strategies as st
 from scipy.linalg import cholesky
 
 from flatgp_torch.control.clf import lqr_clf
-from flatgp_torch.control.robust_inverse import (
-    InverseRobustLQR,
-    RobustInverseSettings,
-    inverse_robust_step,
-)
+from flatgp_torch.control.robust_inverse import InverseRobustLQR, inverse_robust_step
+from flatgp_torch.control.robust_settings import RobustSettings
 from flatgp_torch.gp.inverse_posterior import InversePosterior
 from flatgp_torch.references import make_reference
 from flatgp_torch.systems import make_system
@@ -43,7 +40,7 @@ class FixedInverse:
 )
 def test_bound_covers_the_ratio_with_probability_sqrt_one_minus_delta(slope, slope_variance):
     inverse = FixedInverse(0.1, 0.04, slope, slope_variance, 0.01)
-    step = inverse_robust_step(inverse, np.zeros(3), 0.5, 1.0, RobustInverseSettings())
+    step = inverse_robust_step(inverse, np.zeros(3), 0.5, 1.0, RobustSettings())
     assert step.attained
     rng = np.random.default_rng(1)
     x = rng.normal(0.0, math.sqrt(0.04 + 0.01), 10**6)
@@ -55,9 +52,7 @@ def test_bound_covers_the_ratio_with_probability_sqrt_one_minus_delta(slope, slo
 
 def test_a_denominator_near_zero_hits_the_cap():
     inverse = FixedInverse(0.0, 1.0, -1.0, 0.01, 0.0)  # 1 + dmu/dv = 0: a heavy tail
-    step = inverse_robust_step(
-        inverse, np.zeros(3), 0.0, -2.0, RobustInverseSettings(max_bound=5.0)
-    )
+    step = inverse_robust_step(inverse, np.zeros(3), 0.0, -2.0, RobustSettings(max_bound=5.0))
     assert (step.bound, step.attained) == (5.0, False)
     assert step.v_rob == 5.0  # -c sign(w), w < 0
 
@@ -70,9 +65,7 @@ def test_a_denominator_near_zero_hits_the_cap():
 )
 def test_input_law_is_v_des_plus_mean_minus_c_times_direction(w, eps, v_des):
     inverse = FixedInverse(0.3, 0.02, 0.1, 0.01, 0.005)
-    step = inverse_robust_step(
-        inverse, np.zeros(3), v_des, w, RobustInverseSettings(boundary_layer=eps)
-    )
+    step = inverse_robust_step(inverse, np.zeros(3), v_des, w, RobustSettings(boundary_layer=eps))
     direction = np.clip(w / eps, -1, 1) if eps > 0 else np.sign(w)
     assert step.v_rob == pytest.approx(-step.bound * direction, abs=1e-15)
     assert step.v_command == pytest.approx(v_des + 0.3 + step.v_rob, abs=1e-12)
@@ -83,7 +76,7 @@ def test_input_law_is_v_des_plus_mean_minus_c_times_direction(w, eps, v_des):
 )
 def test_invalid_settings_are_refused(bad):
     with pytest.raises(ValueError):
-        RobustInverseSettings(**bad)
+        RobustSettings(**bad)
 
 
 def _posterior() -> InversePosterior:
@@ -108,7 +101,7 @@ def test_controller_applies_the_nominal_inverse_of_the_commanded_flat_input():
     z_ref, v_ref = reference.flat(1.0, 3)
     terms = clf.terms(z - z_ref, v_ref)
     v_des, w = terms.v_nom, terms.w
-    step = inverse_robust_step(inverse, z, v_des, w, RobustInverseSettings())
+    step = inverse_robust_step(inverse, z, v_des, w, RobustSettings())
     assert u == pytest.approx(float(nominal.inverse(z, step.v_command)), rel=1e-12)
     assert info["bound"] == step.bound and info["denominator"] == step.denominator
     bounded = InverseRobustLQR(inverse, nominal, clf, (-1e-3, 1e-3))

@@ -139,3 +139,23 @@ def test_untimed_rollouts_decide_as_timed_ones_and_record_no_time(
             else:
                 assert b.row[key] == value, key
         np.testing.assert_allclose(b.trace.u, a.trace.u, rtol=0, atol=1e-8)
+
+
+def test_the_robust_lqr_gets_a_bound_check_and_the_others_none(quick_context) -> None:
+    from flatgp_torch.control.robust_settings import DEFAULT_DELTA
+    from flatgp_torch.pipelines.rollout_tasks import run_batch
+
+    config, setup, context = quick_context
+    first = {}  # the first spec of each controller entry
+    for spec in rollout_specs(config, tuple(setup.posteriors)):
+        first.setdefault(spec.controller_index, spec)
+    specs = list(first.values())
+    names = [config.controllers[s.controller_index].name for s in specs]
+    assert "robust_lqr" in names and len(set(names)) > 1
+    for name, outcome in zip(names, run_batch(context, specs), strict=True):
+        if name != "robust_lqr":
+            assert outcome.bound is None, name
+            continue
+        check = outcome.bound
+        assert check.probability == pytest.approx(np.sqrt(1 - DEFAULT_DELTA))
+        assert 0.0 <= check.coverage <= 1.0 and 0.0 <= check.at_cap <= 1.0
