@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+from flatgp_torch.report.labels import CHECK_TITLES
 from flatgp_torch.report.markdown import cell_text, table
 
 __all__ = ["calibrated_coverage", "context_section", "training_section", "warnings_section"]
@@ -88,31 +89,64 @@ def context_section(context: Mapping[str, object]) -> list[str]:
     return lines
 
 
+def _checked_posteriors(
+    summary: Mapping[str, object],
+) -> list[tuple[str, object, dict[str, float]]]:
+    """(targets, beta^(1/2), {check: coverage}) of the summary's main posterior and of each
+    posterior under ``by_targets``; a check is an item with a float ``coverage``."""
+
+    def coverages(part: Mapping[str, object]) -> dict[str, float]:
+        return {
+            key: value["coverage"]
+            for key, value in part.items()
+            if isinstance(value, Mapping) and isinstance(value.get("coverage"), float)
+        }
+
+    found = [(str(summary.get("targets", "main")), summary.get("beta_half"), coverages(summary))]
+    by_targets = summary.get("by_targets")
+    if isinstance(by_targets, Mapping):
+        found += [
+            (str(name), part.get("beta_half"), coverages(part))
+            for name, part in by_targets.items()
+            if isinstance(part, Mapping)
+        ]
+    return [entry for entry in found if entry[2]]
+
+
 def training_section(training: Mapping[str, object]) -> list[str]:
-    """Bound coverage of the first training seed (every float item whose dotted key ends in
-    ``coverage``) and the calibrated value for the item ending in ``beta_half``; the
-    hyperparameters and calibration of every seed have sections of their own
-    (:mod:`flatgp_torch.report.evidence`)."""
-    items = _flatten(training)
-    lines = [
+    r"""The share of checked points with :math:`|\mu - \psi| \le \beta^{1/2}\sigma`, per
+    posterior of the first training seed (one per ``training.targets`` entry) and per check,
+    next to the share a calibrated posterior gives; the calibration of every seed at
+    k = 1, 2, 3 has a section of its own (:mod:`flatgp_torch.report.evidence`)."""
+    posteriors = _checked_posteriors(training)
+    if not posteriors:
+        return []
+    checks = list(dict.fromkeys(key for _, _, found in posteriors for key in found))
+    body = []
+    for targets, beta_half, found in posteriors:
+        calibrated = (
+            f"{100 * calibrated_coverage(beta_half):.1f}%"
+            if isinstance(beta_half, (int, float))
+            else "—"
+        )
+        shares = [f"{100 * found[key]:.1f}%" if key in found else "—" for key in checks]
+        body.append([targets, cell_text(beta_half), *shares, calibrated])
+    return [
         "## Bound coverage away from the training data",
         "",
-        "How to read this: the share of points where the SOCP's bound holds for the first "
-        "training seed's posterior; every seed's coverage at k = 1, 2, 3 is in the calibration "
+        "How to read this: the share of points where the SOCP's bound |mu - psi| <= "
+        "beta^(1/2) sigma holds (psi the plant's true flat input), for each posterior of the "
+        "first training seed (named by its training targets), against the share a calibrated "
+        "Gaussian posterior gives; every seed's coverage at k = 1, 2, 3 is in the calibration "
         "section.",
         "",
+        *table(
+            [
+                "posterior (targets)",
+                "beta^(1/2)",
+                *(CHECK_TITLES.get(k, k) for k in checks),
+                "calibrated",
+            ],
+            body,
+        ),
     ]
-    beta_half = next((v for k, v in items if k.endswith("beta_half")), None)
-    for key, value in items:
-        if key.endswith("coverage") and isinstance(value, float):
-            checked = key.rpartition(".")[0] or "held-out"
-            lines.append(
-                f"- `{key}`: {100 * value:.1f}% of the `{checked}` points satisfy "
-                "|mu - psi| <= beta^(1/2) sigma"
-            )
-    if isinstance(beta_half, (int, float)):
-        expected = calibrated_coverage(beta_half)
-        lines.append(
-            f"- a calibrated Gaussian posterior would give {100 * expected:.1f}% for beta^(1/2) = {beta_half:g}"
-        )
-    return [*lines, ""]

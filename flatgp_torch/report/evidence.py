@@ -24,7 +24,7 @@ import numpy as np
 
 from flatgp_torch.figures import XYSeries, xy_panels, xy_plot
 from flatgp_torch.report.calibration import COVERAGE_SCALES, nominal_level
-from flatgp_torch.report.labels import controller_order, display_name, plural
+from flatgp_torch.report.labels import CHECK_TITLES, controller_order, display_name, plural
 from flatgp_torch.report.markdown import cell_text, table
 from flatgp_torch.report.results import is_timed
 from flatgp_torch.report.statistics import GuaranteeSummary
@@ -46,11 +46,6 @@ _SERIES_COLORS = (
     "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
     "tab:gray", "tab:olive", "tab:cyan",
 )  # fmt: skip
-_CHECKS = {
-    "held_out": "held-out block",
-    "evaluation_reference": "evaluation reference (nominal LQR)",
-    "trajectories": "evaluation trajectories (mean over rollouts)",
-}
 
 
 def coordinate_name(index: int) -> str:
@@ -135,10 +130,10 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
         "samples",
         *(f"k = {k} ({100 * lv:.1f}%)" for k, lv in zip(COVERAGE_SCALES, levels, strict=True)),
     ]
-    bodies: dict[str, list[list[str]]] = {name: [] for name in _CHECKS}
-    series: dict[str, list[XYSeries]] = {name: [] for name in _CHECKS}
+    bodies: dict[str, list[list[str]]] = {name: [] for name in CHECK_TITLES}
+    series: dict[str, list[XYSeries]] = {name: [] for name in CHECK_TITLES}
     for position, (seed, entry) in enumerate(record.items()):
-        for name in _CHECKS:
+        for name in CHECK_TITLES:
             check = entry.get(name)
             if not isinstance(check, Mapping):
                 continue
@@ -166,10 +161,10 @@ def calibration_section(record: Mapping[str, Mapping[str, object]], figures_dir:
         f" value when calibrated): {betas}.",
         "",
     ]
-    for name, title in _CHECKS.items():
+    for name, title in CHECK_TITLES.items():
         if bodies[name]:
             lines += [f"### {title}", "", *table(header, bodies[name])]
-    panels = [(title, series[name]) for name, title in _CHECKS.items() if series[name]]
+    panels = [(title, series[name]) for name, title in CHECK_TITLES.items() if series[name]]
     if panels:
         xy_panels(figures_dir / "calibration.png", panels, xlabel="nominal level 2 Phi(k) - 1",
                   ylabel="empirical coverage", title="GP calibration, k = 1, 2, 3 (per posterior,"

@@ -1,4 +1,5 @@
-"""How the report names and orders what it shows: controllers, bound settings, scenarios, durations.
+"""How the report names and orders what it shows: controllers, bound settings, scenarios, durations,
+the samples a posterior was checked on.
 
 The five controllers of the paper and the variants the shipped configs run next to them (the
 exact-bound robust LQR, and the cvxpy + Clarabel timing entries by their labels
@@ -15,6 +16,7 @@ from collections.abc import Sequence
 from flatgp_torch.report.results import Bounds, Scenario
 
 __all__ = [
+    "CHECK_TITLES",
     "DISPLAY_NAMES",
     "bounds_sort_key",
     "bounds_text",
@@ -34,6 +36,15 @@ DISPLAY_NAMES = {
     "robust_lqr_exact": "robust LQR exact",
     "socp": "SOCP",
     "socp_clarabel": "SOCP (cvxpy)",
+}
+
+
+#: The samples a posterior is checked on (training summary keys, and the trajectories of the
+#: evaluation), by their titles.
+CHECK_TITLES = {
+    "held_out": "held-out block",
+    "evaluation_reference": "evaluation reference (nominal LQR)",
+    "trajectories": "evaluation trajectories (mean over rollouts)",
 }
 
 

@@ -149,8 +149,9 @@ def test_report_renders_context_and_coverage(written_report: tuple[Path, str]) -
     assert "| git_rev | 0123abc |" in markdown
     assert "| evaluate_s | 40.25 |" in markdown
     assert "| clarabel | 0.0012 |" in markdown
-    assert "`heldout.coverage`: 93.8% of the `heldout` points" in markdown
-    assert f"{100 * math.erf(2 / math.sqrt(2)):.1f}% for beta^(1/2) = 2" in markdown
+    calibrated = f"{100 * math.erf(2 / math.sqrt(2)):.1f}%"
+    assert "| posterior (targets) | beta^(1/2) | heldout | calibrated |" in markdown
+    assert f"| main | 2 | 93.8% | {calibrated} |" in markdown
     assert "robust LQR time / SOCP (cvxpy) time**: 8x" in section(markdown, "true")
     assert "## The paper's claims: verdicts" in markdown
 
@@ -278,3 +279,30 @@ def test_the_time_section_names_the_timed_runs(tmp_path: Path) -> None:
     assert f"Timed runs: {timed} of {len(rows)} (noise seed {min(SEEDS)};" in markdown
     everything = report.write_report(tmp_path / "all", synthetic_rows(), [], {}).read_text()
     assert "Timed runs:" not in everything
+
+
+def test_the_coverage_table_has_a_row_per_posterior_of_the_first_seed() -> None:
+    from flatgp_torch.report.context import training_section
+
+    summary = {
+        "targets": "ekf",
+        "beta_half": 2.0,
+        "held_out": {"rmse": 0.5, "coverage": 1.0},
+        "evaluation_reference": {"rmse": 0.1, "coverage": 0.25},
+        "by_targets": {
+            "exact": {
+                "beta_half": 3.0,
+                "held_out": {"coverage": 0.24},
+                "evaluation_reference": {"coverage": 0.5},
+            }
+        },
+    }
+    lines = training_section(summary)
+    header = next(line for line in lines if line.startswith("| posterior"))
+    assert header == (
+        "| posterior (targets) | beta^(1/2) | held-out block | evaluation reference (nominal LQR)"
+        " | calibrated |"
+    )
+    assert f"| ekf | 2 | 100.0% | 25.0% | {100 * math.erf(2 / math.sqrt(2)):.1f}% |" in lines
+    assert f"| exact | 3 | 24.0% | 50.0% | {100 * math.erf(3 / math.sqrt(2)):.1f}% |" in lines
+    assert training_section({"num_train": 250}) == []
