@@ -5,8 +5,8 @@ a second run within the same second; or an explicit ``--out``, recorded in the c
 :data:`RUN_INDEX` so that the latest run can still be found) holding
 
 * ``run.json`` -- kind, status (``running`` | ``complete`` | ``interrupted`` | ``failed``),
-  config name and hash, command line, working directory, git revision, pid, host, start/end
-  times, a heartbeat (rewritten every :data:`HEARTBEAT_INTERVAL_S` while the run lives) and
+  config name and hash, command line, working directory, git revision, pid, host, the
+  :func:`~flatgp_torch.platform_record.platform_record` of the machine, start/end times, a heartbeat (rewritten every :data:`HEARTBEAT_INTERVAL_S` while the run lives) and
   the wall time of every stage;
 * ``config.yaml`` -- the resolved config: ``train.py <run>/config.yaml`` repeats the run;
 * ``.lock`` -- ``flock``-ed exclusively for the whole life of the run (the kernel drops the
@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import IO, Any, Literal
 
 from flatgp_torch.atomic import atomic_write_text
+from flatgp_torch.platform_record import platform_record
 
 __all__ = [
     "DATASET_FILE",
@@ -279,6 +280,7 @@ class RunDirectory:
             "git": git_revision(Path(__file__).resolve().parent),
             "pid": os.getpid(),
             "host": socket.gethostname(),
+            "platform": platform_record(),
             "started": _now(),
             "heartbeat": _now(),
             **(extra or {}),

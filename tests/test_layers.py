@@ -21,7 +21,13 @@ PACKAGE = Path(__file__).resolve().parents[1] / "flatgp_torch"
 
 # Lowest layer first. A module belongs to the first entry that equals it or is a package prefix of it.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("flatgp_torch._version", "flatgp_torch._array", "flatgp_torch._psd", "flatgp_torch.atomic"),
+    (
+        "flatgp_torch._version",
+        "flatgp_torch._array",
+        "flatgp_torch._psd",
+        "flatgp_torch.atomic",
+        "flatgp_torch.platform_record",
+    ),
     ("flatgp_torch.execution", "flatgp_torch.schema", "flatgp_torch.strict_yaml"),
     ("flatgp_torch.systems", "flatgp_torch.references", "flatgp_torch.gp.np_kernels"),
     ("flatgp_torch.gp.defaults",),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import platform
 import shutil
 import socket
 import subprocess
@@ -97,6 +98,7 @@ def test_manifest_records_pid_host_and_a_live_heartbeat(tmp_path: Path) -> None:
     first = read_manifest(run.path)
     assert first["pid"] == os.getpid()
     assert first["host"] == socket.gethostname()
+    assert first["platform"]["python"] == platform.python_version()
     assert first["status"] == "running"
     deadline = time.monotonic() + 10
     while read_manifest(run.path)["heartbeat"] == first["heartbeat"]:

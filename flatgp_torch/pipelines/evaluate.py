@@ -83,6 +83,7 @@ from flatgp_torch.pipelines.run_posteriors import PanelModels, PosteriorSet, loa
 from flatgp_torch.pipelines.run_warnings import evaluation_warnings
 from flatgp_torch.pipelines.seed_runs import seed_posteriors
 from flatgp_torch.pipelines.sweeps import SweepPoint, apply_point, check_sweep, sweep_points
+from flatgp_torch.platform_record import platform_record
 from flatgp_torch.report.labels import display_name, plural
 from flatgp_torch.report.statistics import controller_errors
 from flatgp_torch.rundir import POSTERIOR_FILE, SUMMARY_FILE, RunDirectory, latest_run
@@ -367,6 +368,8 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "rollouts": len(specs),
         "rollout_seconds": round(run.timings["rollouts"], 2),
         "execution": {"workers": execution.workers, "backend": execution.backend},
+        "platform": platform_record(),
+        "training_platform": setup.training_summary.get("platform", {}),
         "training": setup.training_summary,
         "posterior_summaries": summaries,
         "calibration": calibration,

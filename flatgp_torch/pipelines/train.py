@@ -103,6 +103,7 @@ from flatgp_torch.pipelines.seed_runs import (
     posterior_entry,
     seed_directory,
 )
+from flatgp_torch.platform_record import platform_record
 from flatgp_torch.rundir import DATASET_FILE, POSTERIOR_FILE, SUMMARY_FILE, RunDirectory
 
 __all__ = [
@@ -381,7 +382,8 @@ def _seed_summary(
 ) -> dict[str, Any]:
     """The part of a seed's ``summary.json`` every plant shares: the data, the main posterior's
     (first of ``training.targets``) checks, fit and hyperparameters at the top, the others' in
-    ``by_targets``."""
+    ``by_targets``, and the :func:`~flatgp_torch.platform_record.platform_record` of the
+    process that fitted them (with torch's CPU capability)."""
     targets = config.training.targets
     main = by_targets[targets[0]]
     return {
@@ -401,6 +403,7 @@ def _seed_summary(
         "hyperparameters": main["hyperparameters"],
         "posteriors": manifest,
         "by_targets": {name: by_targets[name] for name in targets[1:]},
+        "platform": platform_record(),
     }
 
 

@@ -97,6 +97,11 @@ def test_training_run_directory_is_complete(quick_runs: tuple[Path, Path]) -> No
     summary = json.loads((train / "summary.json").read_text())
     assert summary["num_train"] == config.training.num_points
     assert len(summary["fit"]["final_mll_per_point"]) == config.gp.restarts
+    # the fit's platform names torch's CPU kernels (they decide near-tied optima)
+    import torch
+
+    assert summary["platform"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert manifest["platform"]["machine"] == summary["platform"]["machine"]
     # The held-out block is the last second of the 5 s run: 100 (0.2 x 499) of the 499 samples
     # at t = 0.01 ... 4.99 s, all after the last training sample.
     held_out = summary["held_out"]
@@ -150,6 +155,9 @@ def test_results_are_complete_and_socp_beats_nominal_lqr(quick_runs: tuple[Path,
     assert median["socp"] < median["socp_clarabel"]
     text = (evaluate / "report.md").read_text()
     assert "socp_clarabel" in text
+    # the report names the platforms of the evaluation and of the training fit
+    assert "### platform\n" in text and "### training_platform\n" in text
+    assert "| torch_cpu_capability |" in text.split("### training_platform")[1]
     assert read_manifest(evaluate)["posterior"].endswith("posterior.safetensors")
 
 
