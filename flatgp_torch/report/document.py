@@ -33,6 +33,7 @@ from flatgp_torch.report.evidence import (
     sweep_section,
     timing_note,
 )
+from flatgp_torch.report.inverse_gp import inverse_gp_section
 from flatgp_torch.report.labels import (
     bounds_sort_key,
     bounds_text,
@@ -422,6 +423,8 @@ def write_report(
     if isinstance(calibration, Mapping):
         lines += calibration_section(calibration, figures_dir)
     lines += bound_coverage_section(context.get("bound_coverage") or [])
+    if isinstance(summaries, Mapping):
+        lines += inverse_gp_section(summaries)
     headline = ValidatedRows(row for row in clean if row["sweep"] in (None, clean[0]["sweep"]))
     if len(headline) < len(clean):
         point = ", ".join(f"{k} = {v}" for k, v in clean[0]["sweep"].items())

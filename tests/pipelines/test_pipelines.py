@@ -158,6 +158,9 @@ def test_results_are_complete_and_socp_beats_nominal_lqr(quick_runs: tuple[Path,
     # the report names the platforms of the evaluation and of the training fit
     assert "### platform\n" in text and "### training_platform\n" in text
     assert "| torch_cpu_capability |" in text.split("### training_platform")[1]
+    # robust_lqr's inverse GP against the truth, in the report (errors in variables)
+    inverse = text.split("## The inverse GP of robust LQR [5]")[1].split("\n## ")[0]
+    assert "- ekf targets (1 posterior," in inverse and "| 0/exact | held-out block |" in inverse
     assert read_manifest(evaluate)["posterior"].endswith("posterior.safetensors")
 
 
