@@ -33,6 +33,7 @@ from flatgp_torch.control.settings import FILTER_METHODS, FilterMethod
 from flatgp_torch.systems.base import FlatSystem, InputBounds, check_input_bounds
 
 __all__ = [
+    "SATURATION_RTOL",
     "Controller",
     "Decision",
     "Diagnostics",
@@ -46,13 +47,29 @@ __all__ = [
     "posterior_inputs",
     "query_affine_form",
     "query_multi_output_form",
+    "saturation_reach",
     "theorem_1",
 ]
 
 Diagnostics = dict[str, float | str | bool | np.ndarray]
 FloatArray = np.ndarray
 
-_SATURATION_RTOL = 1e-9
+#: An input within ``SATURATION_RTOL * (1 + |b|)`` of a finite bound ``b`` lies on it
+#: (:func:`saturation_reach`). Clarabel returns the optimum of an active bound within
+#: 2.6e-11 to 2.6e-7 of it (300 random QPs at the +-15 deg bound of the paper), so a tighter
+#: reach would count 21% of the cvxpy entries' saturated steps as free (session 8).
+SATURATION_RTOL = 1e-6
+
+
+def saturation_reach(bound: float | np.ndarray) -> float | np.ndarray:
+    r"""The distance :math:`10^{-6} (1 + |b|)` within which an input lies on the finite bound
+    :math:`b` (:data:`SATURATION_RTOL`); :math:`-\infty` for an infinite bound (never reached).
+    Elementwise for an array of bounds."""
+    if np.ndim(bound) == 0:
+        value = float(bound)
+        return SATURATION_RTOL * (1.0 + abs(value)) if math.isfinite(value) else -math.inf
+    b = np.asarray(bound, dtype=np.float64)
+    return np.where(np.isfinite(b), SATURATION_RTOL * (1.0 + np.abs(b)), -math.inf)
 
 
 class Reference(Protocol):
@@ -218,10 +235,7 @@ class Controller(abc.ABC):
         self.u_min, self.u_max = self.input_bounds or (-math.inf, math.inf)
         self._held_input = 0.0
         # An input within these distances of a finite bound is on it (never, for an infinite one).
-        self._lower_reach, self._upper_reach = (
-            _SATURATION_RTOL * (1.0 + abs(bound)) if math.isfinite(bound) else -math.inf
-            for bound in (self.u_min, self.u_max)
-        )
+        self._lower_reach, self._upper_reach = map(saturation_reach, (self.u_min, self.u_max))
 
     @classmethod
     def check_dimensions(cls, num_inputs: int, num_outputs: int) -> None:
@@ -244,10 +258,7 @@ class Controller(abc.ABC):
         bounds = np.array(pairs, dtype=np.float64).reshape(m, 2)
         self.u_min, self.u_max = bounds[:, 0].copy(), bounds[:, 1].copy()
         self._held_input = np.zeros(m)
-        self._lower_reach, self._upper_reach = (
-            np.where(np.isfinite(b), _SATURATION_RTOL * (1.0 + np.abs(b)), -math.inf)
-            for b in (self.u_min, self.u_max)
-        )
+        self._lower_reach, self._upper_reach = map(saturation_reach, (self.u_min, self.u_max))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(input_bounds={self.input_bounds!r})"

@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from flatgp_torch.control.controller_base import saturation_reach
 from flatgp_torch.simulation import Rollout
 
 __all__ = [
-    "BOUND_TOLERANCE",
     "chance_slack_rates",
     "decision_fields",
     "error_fields",
@@ -64,18 +64,14 @@ def decision_fields(rollout: Rollout, has_slack: bool, *, timed: bool) -> dict[s
     }
 
 
-#: An input within this fraction of its bound range of a bound lies on it: the conic solvers
-#: return an optimum on a bound to about 1e-13 (fast path) or 1e-9 (Clarabel), not exactly.
-BOUND_TOLERANCE = 1e-6
-
-
 def on_bound(u: np.ndarray, bounds: tuple[float, float] | None) -> np.ndarray:
     """Steps at which the input channel ``u`` ``(T,)`` lies on one of its ``bounds`` (within
-    :data:`BOUND_TOLERANCE` of the range ``u_max - u_min``)."""
+    :func:`~flatgp_torch.control.controller_base.saturation_reach` of it, the reach of the
+    controllers' own ``saturated`` diagnostic)."""
     if bounds is None:
         return np.zeros(u.shape, dtype=bool)
-    tolerance = BOUND_TOLERANCE * (bounds[1] - bounds[0])
-    return (u <= bounds[0] + tolerance) | (u >= bounds[1] - tolerance)
+    low, high = bounds
+    return (u <= low + saturation_reach(low)) | (u >= high - saturation_reach(high))
 
 
 def violation_rates(

@@ -24,6 +24,7 @@ from flatgp_torch.control import (
     lqr_clf,
     make_controller,
 )
+from flatgp_torch.control.controller_base import saturation_reach
 from flatgp_torch.references import Sinusoid
 from flatgp_torch.simulation import simulate
 from flatgp_torch.systems import make_system
@@ -255,9 +256,33 @@ def test_input_bounds_are_respected_and_flagged(name, params, plant, nominal, cl
         assert bounds[0] <= u <= bounds[1]
         assert DIAGNOSTIC_KEYS <= set(info)
         # Clarabel lands on a bound to within its tolerance
-        assert info["saturated"] == any(abs(u - b) <= 1e-9 * (1.0 + abs(b)) for b in bounds)
+        assert info["saturated"] == any(abs(u - b) <= saturation_reach(b) for b in bounds)
         saturated += info["saturated"]
     assert saturated >= 15
+
+
+@pytest.mark.parametrize("name", ["constrained_qp", "socp"])
+def test_the_cvxpy_path_counts_the_steps_on_a_bound_as_the_exact_path(name, plant, nominal, clf):
+    """Both solver paths decide alike (to the solvers' accuracy), so the saturation flag, which
+    the report's saturation rates count, must agree step by step; Clarabel's optimum at an
+    active bound lies up to ~3e-7 inside it, and the flag's reach must cover that."""
+    bounds = (-0.2617993877991494, 0.2617993877991494)  # the paper's +-15 deg
+    reference = Sinusoid(amplitude=0.6, omega=1.5, offset=0.0)
+    kwargs = dict(clf=clf, nominal=nominal, posterior=PlantPosterior(plant, 1e-3 * np.eye(2)),
+                  input_bounds=bounds)  # fmt: skip
+    exact = make_controller(name, method="exact", **kwargs)
+    generic = make_controller(name, method="clarabel", **kwargs)
+    rng = np.random.default_rng(11)
+    flags = []
+    for t, z in zip(*_random_states(rng, reference, 300), strict=True):
+        e = z - reference.flat(t, 3)[0]
+        (u_exact, exact_info), (u_generic, generic_info) = (
+            controller.compute(t, e, reference) for controller in (exact, generic)
+        )
+        assert u_generic == pytest.approx(u_exact, abs=1e-5)
+        assert generic_info["saturated"] == exact_info["saturated"], (u_exact, u_generic)
+        flags.append(exact_info["saturated"])
+    assert 30 <= sum(flags) <= 270  # bounds active on some steps, free on others
 
 
 @pytest.mark.parametrize(("name", "params"), LEARNING)
