@@ -15,8 +15,8 @@ Example:
 >>> s = RobustSettings()
 >>> (s.delta, s.max_bound, s.boundary_layer, round(s.probability, 6))
 (0.05, 100.0, 0.0, 0.974679)
->>> RobustSettings(boundary_layer=0.1).direction(0.02)
-0.2
+>>> RobustSettings(boundary_layer=0.1).direction(0.025)
+0.25
 """
 
 from __future__ import annotations
