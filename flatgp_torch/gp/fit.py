@@ -55,6 +55,8 @@ class FitRecord:
     :ivar jitter: largest diagonal jitter that had to be added to a Cholesky factorisation
         (0.0 if none was needed).
     :ivar optimizer: ``"adam"`` or ``"lbfgs"``.
+    :ivar restart_parameters: the raw parameters (name -> array) each restart ended with, in
+        restart order; empty for a single Adam restart (the returned model's are its own).
     """
 
     loss_history: np.ndarray
@@ -65,6 +67,7 @@ class FitRecord:
     wall_time_s: float
     jitter: float
     optimizer: str
+    restart_parameters: tuple[dict[str, np.ndarray], ...] = ()
 
 
 class _NonFiniteEvaluation(RuntimeError):
@@ -429,5 +432,9 @@ def fit_gp(
         wall_time_s=time.perf_counter() - start,
         jitter=jitter.used,
         optimizer=optimizer,
+        restart_parameters=tuple(
+            {name: value.detach().cpu().numpy().copy() for name, value in restart.items()}
+            for restart in fitted
+        ),
     )
     return model, record

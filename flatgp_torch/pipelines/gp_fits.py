@@ -154,13 +154,19 @@ def fit_inverse(components: Components, data: TrainingData) -> Any:
     return fit_with_config(components, model)[0]
 
 
-def hyperparameters(model: Any) -> dict[str, Any]:
+def hyperparameters(model: Any, raw_values: dict[str, Any] | None = None) -> dict[str, Any]:
     """The learned hyperparameters, constrained (actual) values, by parameter name (without a
-    sparse GP's inducing points and variational distribution: they are in the posterior file)."""
+    sparse GP's inducing points and variational distribution: they are in the posterior file);
+    with ``raw_values`` (name -> raw array, e.g. a restart of ``FitRecord.restart_parameters``)
+    those values under the model's constraints instead of the model's own."""
+    import torch
+
     values = {}
     for name, raw, constraint in model.named_parameters_and_constraints():
         if name.startswith("variational_strategy."):
             continue
+        if raw_values is not None:
+            raw = torch.as_tensor(raw_values[name], dtype=raw.dtype)
         value = constraint.transform(raw) if constraint is not None else raw
         values[name.replace("raw_", "")] = value.detach().cpu().double().numpy().tolist()
     return values
@@ -170,12 +176,15 @@ def hyperparameters(model: Any) -> dict[str, Any]:
 _TRACE_POINTS = 50
 
 
-def fit_summary(record: Any, sparse: bool = False) -> dict[str, Any]:
+def fit_summary(record: Any, sparse: bool = False, model: Any = None) -> dict[str, Any]:
     """Final marginal log-likelihood per data point of every restart (a sparse GP: its ELBO per
     data point, and the best restart's minibatch ELBO trace, at most ``_TRACE_POINTS`` steps evenly
     spaced), and fit bookkeeping. With a kernel block's ``outputscale_prior`` it is the objective
-    the fit maximised and the restart was chosen by, the MAP-II one: plus the log prior / N."""
-    fit = {
+    the fit maximised and the restart was chosen by, the MAP-II one: plus the log prior / N.
+    With the fitted ``model`` and restarts recorded, also the hyperparameters every restart
+    ended with (``restart_hyperparameters``, :func:`hyperparameters`; for
+    :mod:`~flatgp_torch.pipelines.restart_ties`)."""
+    fit: dict[str, Any] = {
         f"final_{'elbo' if sparse else 'mll'}_per_point": (-np.asarray(record.final_loss)).tolist(),
         "best_restart": int(record.best),
         "batch_sizes": list(record.batch_sizes),
@@ -183,6 +192,10 @@ def fit_summary(record: Any, sparse: bool = False) -> dict[str, Any]:
         "jitter": float(record.jitter),
         "wall_time_s": round(float(record.wall_time_s), 3),
     }
+    if model is not None and record.restart_parameters:
+        fit["restart_hyperparameters"] = [
+            hyperparameters(model, raw) for raw in record.restart_parameters
+        ]
     if sparse:
         trace = -np.asarray(record.loss_history)[record.best]
         steps = np.linspace(0, len(trace) - 1, min(_TRACE_POINTS, len(trace))).round().astype(int)

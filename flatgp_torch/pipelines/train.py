@@ -28,8 +28,11 @@ r"""Training pipeline: training run -> EKF (+ RTS smoother) -> dataset -> GP fit
 
    (or, with ``gp.calibrate_beta``, the posterior's split-conformal value on the held-out block
    of its own targets: :func:`~flatgp_torch.pipelines.posterior_check.checked_beta_half`).
+5. Each forward fit's restarts are compared with its best one: a restart within 1 nat of it
+   with a hyperparameter more than 2x apart (:mod:`~flatgp_torch.pipelines.restart_ties`) is
+   listed under the fit's ``near_tied_restarts`` and warned about.
 
-Steps 1-4 run once per entry of ``training.seeds`` (each seed draws its own sensor noise and
+Steps 1-5 run once per entry of ``training.seeds`` (each seed draws its own sensor noise and
 GP initialisation), the seeds as parallel tasks of :func:`flatgp_torch.execution.run_tasks`:
 a run holds one posterior per (training seed, target) pair, the first seed's at the top of the
 run directory and seed ``s``'s in ``seed-<s>/`` (layout: :mod:`~flatgp_torch.pipelines.seed_runs`).
@@ -84,6 +87,7 @@ from flatgp_torch.pipelines.posterior_check import (
     evaluation_reference_rollout,
     evaluation_reference_spec,
 )
+from flatgp_torch.pipelines.restart_ties import near_tied_restarts, restart_tie_warnings
 from flatgp_torch.pipelines.rollout_tasks import config_json
 from flatgp_torch.pipelines.run_posteriors import (
     load_inverse_posterior,
@@ -234,11 +238,14 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
             }
             all_checks[name] = checks
             model, record, _ = fitted[name]
+            fit = fit_summary(record, config.gp.inducing_points is not None, model)
+            inputs = with_targets(data, name)
+            fit["near_tied_restarts"] = near_tied_restarts(fit, inputs.z, inputs.u)
             by_targets[name] = {
                 "files": manifest[name],
                 "beta_half": beta_half,
                 **{key: check.summary() for key, check in checks.items()},
-                "fit": fit_summary(record, config.gp.inducing_points is not None),
+                "fit": fit,
                 "hyperparameters": hyperparameters(model),
             }
             if inverse_needed:
@@ -269,6 +276,15 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
             ),
             *posterior_check_warnings(
                 {name: summary[name] for name in samples}, summary["beta_half"]
+            ),
+            *(
+                warning
+                for name in targets
+                for warning in restart_tie_warnings(
+                    f"the {name}-target fit",
+                    by_targets[name]["fit"]["near_tied_restarts"],
+                    by_targets[name]["fit"]["best_restart"],
+                )
             ),
         ]
     with run.stage("figures"):

@@ -35,6 +35,7 @@ __all__ = [
     "coordinate_name",
     "guarantee_section",
     "hyperparameter_name",
+    "hyperparameter_rows",
     "learned_model_section",
     "seed_count_note",
     "sweep_section",
@@ -64,7 +65,8 @@ def hyperparameter_name(key: str) -> str:
     return " ".join(parts)
 
 
-def _hyperparameter_rows(hyperparameters: Mapping[str, object]) -> dict[str, float]:
+def hyperparameter_rows(hyperparameters: Mapping[str, object]) -> dict[str, float]:
+    """Hyperparameters by readable name, one entry per element (``alpha lengthscale of y'``)."""
     rows: dict[str, float] = {}
     for key, value in hyperparameters.items():
         flat = np.ravel(np.asarray(value, dtype=np.float64))
@@ -83,7 +85,7 @@ def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list
         return []
     seeds = list(summaries)
     values = {
-        seed: _hyperparameter_rows(s.get("hyperparameters", {})) for seed, s in summaries.items()
+        seed: hyperparameter_rows(s.get("hyperparameters", {})) for seed, s in summaries.items()
     }
     names = list(dict.fromkeys(name for rows in values.values() for name in rows))
     body = [[name, *(cell_text(values[seed].get(name)) for seed in seeds)] for name in names]
@@ -93,8 +95,18 @@ def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list
         if not isinstance(fit, Mapping):
             continue
         mll = ", ".join(f"{v:.4g}" for v in fit.get("final_mll_per_point", []))
+        ties = fit.get("near_tied_restarts")
+        tied = (
+            "—"
+            if ties is None
+            else "; ".join(
+                f"{t['restart']} ({t['gap_nats']:.2g} nats, {t['parameter']} {t['ratio']:.3g}x)"
+                for t in ties
+            )
+            or "none"
+        )
         fits.append([seed, str(fit.get("optimizer", "—")), cell_text(fit.get("wall_time_s")),
-                     cell_text(fit.get("best_restart")), mll])  # fmt: skip
+                     cell_text(fit.get("best_restart")), mll, tied])  # fmt: skip
     return [
         "## Learned model",
         "",
@@ -103,7 +115,10 @@ def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list
         "(constrained values; lengthscales in the unit of their flat-state coordinate, "
         "outputscales and the noise variance in squared flat-input units), then each fit's "
         "wall time and final marginal log-likelihood per data point of every restart "
-        "(restarts run as one batch, so the time is the batch's).",
+        "(restarts run as one batch, so the time is the batch's), and the restarts that end "
+        "within 1 nat (in all) of the best with a hyperparameter more than 2x apart: the data "
+        "do not decide between them, and the posterior away from the training data depends on "
+        "which one wins (the largest ratio is named).",
         "",
         *table(["hyperparameter", *seeds], body),
         *table(
@@ -113,6 +128,7 @@ def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list
                 "fit time [s]",
                 "best restart",
                 "final MLL per point, per restart",
+                "near-tied restarts",
             ],
             fits,
         ),

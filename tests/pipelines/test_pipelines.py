@@ -97,6 +97,11 @@ def test_training_run_directory_is_complete(quick_runs: tuple[Path, Path]) -> No
     summary = json.loads((train / "summary.json").read_text())
     assert summary["num_train"] == config.training.num_points
     assert len(summary["fit"]["final_mll_per_point"]) == config.gp.restarts
+    # every restart's hyperparameters, the best one's those of the exported model
+    restarts = summary["fit"]["restart_hyperparameters"]
+    assert len(restarts) == config.gp.restarts
+    assert restarts[summary["fit"]["best_restart"]] == summary["hyperparameters"]
+    assert isinstance(summary["fit"]["near_tied_restarts"], list)
     # the fit's platform names torch's CPU kernels (they decide near-tied optima)
     import torch
 
