@@ -374,7 +374,7 @@ def run_evaluation(setup: EvaluationSetup, run: RunDirectory) -> list[dict[str, 
         "posterior_summaries": summaries,
         "calibration": calibration,
         "bound_coverage": bounds,
-        "warnings": evaluation_warnings(config, setup.components, setup.training_summary),
+        "warnings": evaluation_warnings(config, setup.components, setup.seed_summaries),
     }
     if setup.components.multivariable:
         plant = setup.components.plant

@@ -126,12 +126,17 @@ def near_tied_restarts(fit: Mapping[str, Any], z: ArrayLike, u: ArrayLike) -> li
 
 
 def restart_tie_warnings(label: str, ties: list[dict[str, Any]], best: int) -> list[str]:
-    """One warning per near-tied restart of the fit named ``label`` (e.g. ``"the exact-target
-    fit"``)."""
+    """The warning (none without ties) of the fit named ``label`` (e.g. ``"the exact-target
+    fit"``), naming each near-tied restart, its gap and its most distant hyperparameter."""
+    if not ties:
+        return []
+    listed = "; ".join(
+        f"restart {t['restart']} ({t['gap_nats']:.2g} nats below it, {t['parameter']}"
+        f" {t['ratio']:.3g}x apart)"
+        for t in ties
+    )
     return [
-        f"{label}: restart {tie['restart']} ends {tie['gap_nats']:.3g} nats below the best"
-        f" (restart {best}) with {tie['parameter']} {tie['ratio']:.3g}x apart: the data do not"
-        " decide between them, so the posterior away from the training data (and which restart"
-        " wins, e.g. on another CPU) is not determined by them"
-        for tie in ties
+        f"{label} is not decided by the data: {listed} within {NEAR_TIE_NATS:g} nat of the best"
+        f" (restart {best}); the posterior away from the training data depends on which one"
+        " wins, and that can change with rounding (e.g. on another CPU)"
     ]

@@ -81,10 +81,20 @@ def closed_loop_bandwidth(clf: ClfDesign) -> float:
 
 
 def evaluation_warnings(
-    config: ExperimentConfig, components: Components, training_summary: Mapping[str, Any]
+    config: ExperimentConfig,
+    components: Components,
+    seed_summaries: Mapping[int | None, Mapping[str, Any]],
 ) -> list[str]:
-    """The training run's warnings, then every evaluation omega beyond the bandwidth."""
-    found = [str(w) for w in training_summary.get("warnings", ()) if isinstance(w, str)]
+    """The training run's warnings, every training seed's (``"training seed s: ..."`` when the
+    run has several), then the evaluation's: every omega beyond the bandwidth and every
+    reference the plant cannot follow or whose exact tracking needs an input beyond a bound."""
+    several = len(seed_summaries) > 1
+    found = [
+        f"training seed {seed}: {warning}" if several and seed is not None else warning
+        for seed, summary in seed_summaries.items()
+        for warning in summary.get("warnings", ())
+        if isinstance(warning, str)
+    ]
     bandwidth = closed_loop_bandwidth(components.clf)
     evaluation = config.evaluation
     for index, scenario in enumerate(evaluation.scenarios):

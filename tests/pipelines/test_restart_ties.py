@@ -101,12 +101,19 @@ def test_non_finite_and_unrecorded_restarts_are_left_out() -> None:
     assert near_tied_restarts({"final_mll_per_point": [1.0], "best_restart": 0}, *WIDE) == []
 
 
-def test_the_warning_names_the_restarts_gap_and_parameter() -> None:
+def test_one_warning_per_fit_names_each_tied_restart() -> None:
     (warning,) = restart_tie_warnings("the exact-target fit", near_tied_restarts(FIT, *WIDE), 0)
     assert warning.startswith(
-        "the exact-target fit: restart 3 ends 0.01 nats below the best (restart 0) with alpha "
-        "lengthscale of y 19.6x apart"
+        "the exact-target fit is not decided by the data: restart 3 (0.01 nats below it, alpha "
+        "lengthscale of y 19.6x apart) within 1 nat of the best (restart 0);"
     )
+    ties = [
+        {"restart": 1, "gap_nats": 0.0182, "parameter": "p", "ratio": 5.19},
+        {"restart": 2, "gap_nats": 0.0413, "parameter": "q", "ratio": 3.0},
+    ]
+    (both,) = restart_tie_warnings("fit", ties, 3)
+    assert "restart 1 (0.018 nats below it, p 5.19x apart); restart 2 (0.041 nats" in both
+    assert restart_tie_warnings("fit", [], 0) == []
 
 
 def test_the_learned_model_table_names_the_near_tied_restarts() -> None:

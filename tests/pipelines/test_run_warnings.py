@@ -52,7 +52,7 @@ def test_only_omegas_beyond_the_bandwidth_are_warned_about() -> None:
     )
     components = build_components(config)
     bandwidth = closed_loop_bandwidth(components.clf)
-    found = evaluation_warnings(config, components, {"warnings": ["from training", 3]})
+    found = evaluation_warnings(config, components, {0: {"warnings": ["from training", 3]}})
     assert found[0] == "from training"
     beyond = [w for w in found[1:] if "bandwidth" in w]
     assert len(beyond) == sum(omega > bandwidth for omega in (0.3, 1.5, 20.0))
@@ -124,3 +124,13 @@ def test_an_input_gain_of_the_wrong_sign_is_reported() -> None:
         "the GP's input gain d mu/du has the opposite sign of the nominal model's on 25.0% of"
         " held_out: a controller that inverts it pushes the wrong way"
     ]
+
+
+def test_every_training_seeds_warnings_are_reported_with_its_seed() -> None:
+    config = load_config(QUICK)
+    components = build_components(config)
+    summaries = {0: {"warnings": ["a"]}, 3: {"warnings": ["b", "c"]}, 4: {}}
+    found = evaluation_warnings(config, components, summaries)
+    assert found[:3] == ["training seed 0: a", "training seed 3: b", "training seed 3: c"]
+    (only,) = evaluation_warnings(config, components, {None: {"warnings": ["a"]}})[:1]
+    assert only == "a"  # a run of one seed names none
