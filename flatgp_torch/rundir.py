@@ -6,8 +6,9 @@ a second run within the same second; or an explicit ``--out``, recorded in the c
 
 * ``run.json`` -- kind, status (``running`` | ``complete`` | ``interrupted`` | ``failed``),
   config name and hash, command line, working directory, git revision, pid, host, the
-  :func:`~flatgp_torch.platform_record.platform_record` of the machine, start/end times, a heartbeat (rewritten every :data:`HEARTBEAT_INTERVAL_S` while the run lives) and
-  the wall time of every stage;
+  :func:`~flatgp_torch.platform_record.platform_record` of the machine, start/end times, a
+  heartbeat (rewritten every :data:`HEARTBEAT_INTERVAL_S` while the run lives) and the wall
+  time of every stage;
 * ``config.yaml`` -- the resolved config: ``train.py <run>/config.yaml`` repeats the run;
 * ``.lock`` -- ``flock``-ed exclusively for the whole life of the run (the kernel drops the
   lock when the process dies, however it dies);

@@ -56,8 +56,9 @@ FloatArray = np.ndarray
 
 #: An input within ``SATURATION_RTOL * (1 + |b|)`` of a finite bound ``b`` lies on it
 #: (:func:`saturation_reach`). Clarabel returns the optimum of an active bound within
-#: 2.6e-11 to 2.6e-7 of it (300 random QPs at the +-15 deg bound of the paper), so a tighter
-#: reach would count 21% of the cvxpy entries' saturated steps as free (session 8).
+#: 2.6e-11 to 2.6e-7 of it (300 random QPs at the +-15 deg bound of the paper; 21% of them
+#: beyond 1.26e-9): with the former reach of 1e-9 (1 + |b|) the cvxpy QP of the drag-3 run
+#: counted 16.6% of its steps on the bound where its exact twin counted 23.8% (session 8).
 SATURATION_RTOL = 1e-6
 
 

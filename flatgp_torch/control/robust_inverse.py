@@ -58,7 +58,11 @@ import numpy as np
 from flatgp_torch.control.clf import ClfDesign, ClfTerms
 from flatgp_torch.control.controller_base import Controller, Decision, check_nominal
 from flatgp_torch.control.ratio_bound import DEFAULT_CAP, ratio_bound
-from flatgp_torch.control.robust_settings import DEFAULT_DELTA, RobustSettings
+from flatgp_torch.control.robust_settings import (
+    DEFAULT_BOUNDARY_LAYER,
+    DEFAULT_DELTA,
+    RobustSettings,
+)
 from flatgp_torch.systems.base import FlatSystem
 
 __all__ = [
@@ -142,7 +146,7 @@ class InverseRobustLQR(Controller):
         input_bounds: tuple[float, float] | None = None,
         delta: float = DEFAULT_DELTA,
         max_bound: float = DEFAULT_CAP,
-        boundary_layer: float = 0.0,
+        boundary_layer: float = DEFAULT_BOUNDARY_LAYER,
     ) -> None:
         super().__init__(clf, input_bounds)
         if not callable(getattr(posterior, "predict", None)) or not hasattr(

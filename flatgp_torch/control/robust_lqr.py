@@ -26,7 +26,11 @@ from flatgp_torch.control.controller_base import (
 )
 from flatgp_torch.control.ratio_bound import DEFAULT_CAP
 from flatgp_torch.control.robust import FlatInputPrediction, flat_input_error_bound
-from flatgp_torch.control.robust_settings import DEFAULT_DELTA, RobustSettings
+from flatgp_torch.control.robust_settings import (
+    DEFAULT_BOUNDARY_LAYER,
+    DEFAULT_DELTA,
+    RobustSettings,
+)
 from flatgp_torch.systems.base import FlatSystem
 
 __all__ = ["RobustLQR"]
@@ -73,7 +77,7 @@ class RobustLQR(Controller):
         input_bounds: tuple[float, float] | None = None,
         delta: float = DEFAULT_DELTA,
         max_bound: float = DEFAULT_CAP,
-        boundary_layer: float = 0.0,
+        boundary_layer: float = DEFAULT_BOUNDARY_LAYER,
     ) -> None:
         posterior = check_posterior(posterior)
         super().__init__(clf, input_bounds, posterior_inputs(posterior, clf))

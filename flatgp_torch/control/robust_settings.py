@@ -26,10 +26,12 @@ from dataclasses import dataclass
 
 from flatgp_torch.control.ratio_bound import DEFAULT_CAP
 
-__all__ = ["DEFAULT_DELTA", "RobustSettings"]
+__all__ = ["DEFAULT_BOUNDARY_LAYER", "DEFAULT_DELTA", "RobustSettings"]
 
 #: The paper's failure probability :math:`\delta` of the bound.
 DEFAULT_DELTA = 0.05
+#: No boundary layer: the authors' :math:`\mathrm{sign}(w)`.
+DEFAULT_BOUNDARY_LAYER = 0.0
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,7 @@ class RobustSettings:
 
     delta: float = DEFAULT_DELTA
     max_bound: float = DEFAULT_CAP
-    boundary_layer: float = 0.0
+    boundary_layer: float = DEFAULT_BOUNDARY_LAYER
 
     def __post_init__(self) -> None:
         if not 0.0 < self.delta < 1.0:
@@ -61,7 +63,10 @@ class RobustSettings:
         return math.sqrt(1.0 - self.delta)
 
     def direction(self, w: float) -> float:
-        r""":math:`\varsigma(w)`: :math:`\mathrm{sign}(w)` or :math:`\mathrm{clip}(w/\varepsilon, -1, 1)`."""
+        r""":math:`\varsigma(w)`: :math:`\mathrm{sign}(w)` or :math:`\mathrm{clip}(w/\varepsilon, -1, 1)`;
+        NaN for a non-finite :math:`w` (either way)."""
+        if not math.isfinite(w):
+            return math.nan
         if self.boundary_layer > 0.0:
             return min(max(w / self.boundary_layer, -1.0), 1.0)
         return math.copysign(1.0, w) if w != 0.0 else 0.0

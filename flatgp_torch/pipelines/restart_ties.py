@@ -19,13 +19,16 @@ its effect on the kernel is negligible, so that two values that both have none c
   coordinate in the training inputs (the kernel is flat along that coordinate at either value);
 * a block's outputscale is floored at :math:`\epsilon\,\sigma_n^2 / P` with :math:`\epsilon =
   0.01`, :math:`\sigma_n^2` the restart's noise variance and :math:`P` the block's mean input
-  power (1 for the :math:`\alpha` block, :math:`\overline{u_j^2}` for :math:`\beta_j`): below it,
-  the block's share of the prior variance of a training target is under 1% of the noise's.
+  power (1 for the :math:`\alpha` block, :math:`\overline{u_j^2}` for :math:`\beta_j`,
+  :math:`\sum_j \overline{u_j^2}` for one :math:`\beta` block shared by every input): below
+  it, the block's share of the prior variance of a training target is under 1% of the noise's.
 
 The data then support several posteriors that differ away from the training data, and which
 restart wins can turn on rounding: on the paper config's exact-target fits torch's AVX2 and
 AVX-512 kernels pick different restarts (``docs/experiments.md``, session 8). The training
-summary lists such restarts under the fit's ``near_tied_restarts`` and warns.
+summary lists such restarts under the fit's ``near_tied_restarts`` and warns; only exact GPs
+are checked (a sparse GP's ELBO is a bound, not the marginal likelihood, and its restarts are
+not compared), and only the forward GP of a plant with one flat output.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from flatgp_torch.report.evidence import hyperparameter_rows
+from flatgp_torch.report.labels import hyperparameter_rows
 
 __all__ = [
     "DISTINCT_RATIO",
@@ -62,12 +65,17 @@ _NOISE = "likelihood.noise_covar.noise"
 _BETA_BLOCK = re.compile(r"beta_kernels\.(\d+)\.")
 
 
-def _block_power(key: str, power: np.ndarray) -> float:
-    """The mean input power :math:`P` of the kernel block of an outputscale ``key``."""
+def _block_power(key: str, power: np.ndarray, beta_blocks: int) -> float:
+    r"""The mean input power :math:`P` of the kernel block of an outputscale ``key``: 1 for the
+    :math:`\alpha` block, :math:`\overline{u_j^2}` for input :math:`j`'s own :math:`\beta_j`
+    block, :math:`\sum_j \overline{u_j^2}` for one :math:`\beta` block shared by every input
+    (``beta_blocks`` is the number of :math:`\beta` blocks)."""
     found = _BETA_BLOCK.search(key)
-    if found:
-        return float(power[int(found.group(1))])
-    return float(np.mean(power)) if ".beta_kernel." in key else 1.0
+    if found is None:
+        return 1.0
+    if beta_blocks == 1:
+        return float(np.sum(power))
+    return float(power[int(found.group(1))])
 
 
 def _comparable(
@@ -77,15 +85,15 @@ def _comparable(
     (module docstring)."""
     cap = FLAT_LENGTHSCALE * spreads
     noise = float(np.ravel(values.get(_NOISE, [math.nan]))[0])
+    beta_blocks = len({match.group(1) for key in values if (match := _BETA_BLOCK.search(key))})
     adjusted: dict[str, Any] = {}
     for key, value in values.items():
         array = np.asarray(value, dtype=np.float64)
         if key.endswith("lengthscale") and array.shape[-1:] == cap.shape:
             adjusted[key] = np.minimum(array, cap)
         elif key.endswith("outputscale") and math.isfinite(noise):
-            adjusted[key] = np.maximum(
-                array, NEGLIGIBLE_VARIANCE * noise / _block_power(key, power)
-            )
+            floor = NEGLIGIBLE_VARIANCE * noise / _block_power(key, power, beta_blocks)
+            adjusted[key] = np.maximum(array, floor)
         else:
             adjusted[key] = value
     return hyperparameter_rows(adjusted)

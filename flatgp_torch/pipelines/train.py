@@ -238,9 +238,11 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
             }
             all_checks[name] = checks
             model, record, _ = fitted[name]
-            fit = fit_summary(record, config.gp.inducing_points is not None, model)
-            inputs = with_targets(data, name)
-            fit["near_tied_restarts"] = near_tied_restarts(fit, inputs.z, inputs.u)
+            sparse = config.gp.inducing_points is not None
+            fit = fit_summary(record, sparse, model)
+            if not sparse:  # an ELBO's restarts are not compared (restart_ties)
+                inputs = with_targets(data, name)
+                fit["near_tied_restarts"] = near_tied_restarts(fit, inputs.z, inputs.u)
             by_targets[name] = {
                 "files": manifest[name],
                 "beta_half": beta_half,
@@ -282,7 +284,7 @@ def train_one_posterior(setup: TrainingSetup, run: RunDirectory | SeedRun) -> di
                 for name in targets
                 for warning in restart_tie_warnings(
                     f"the {name}-target fit",
-                    by_targets[name]["fit"]["near_tied_restarts"],
+                    by_targets[name]["fit"].get("near_tied_restarts", []),
                     by_targets[name]["fit"]["best_restart"],
                 )
             ),

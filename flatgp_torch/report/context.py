@@ -15,7 +15,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 from flatgp_torch.report.labels import CHECK_TITLES
-from flatgp_torch.report.markdown import cell_text, table
+from flatgp_torch.report.markdown import cell_text, percent_text, table
 
 __all__ = ["calibrated_coverage", "context_section", "training_section", "warnings_section"]
 
@@ -96,11 +96,16 @@ def _checked_posteriors(
     posterior under ``by_targets``; a check is an item with a float ``coverage``."""
 
     def coverages(part: Mapping[str, object]) -> dict[str, float]:
-        return {
-            key: value["coverage"]
-            for key, value in part.items()
-            if isinstance(value, Mapping) and isinstance(value.get("coverage"), float)
-        }
+        found: dict[str, float] = {}
+        for key, value in part.items():
+            if not (isinstance(value, Mapping) and isinstance(value.get("coverage"), float)):
+                continue
+            found[key] = value["coverage"]
+            outputs = value.get("outputs")  # a plant of several flat outputs: each one's too
+            for name, output in (outputs if isinstance(outputs, Mapping) else {}).items():
+                if isinstance(output, Mapping) and isinstance(output.get("coverage"), float):
+                    found[f"{key}.outputs.{name}"] = output["coverage"]
+        return found
 
     found = [(str(summary.get("targets", "main")), summary.get("beta_half"), coverages(summary))]
     by_targets = summary.get("by_targets")
@@ -113,23 +118,29 @@ def _checked_posteriors(
     return [entry for entry in found if entry[2]]
 
 
+def _check_title(key: str) -> str:
+    """``held-out block``, or ``held-out block, output x`` for ``held_out.outputs.x``."""
+    check, _, output = key.partition(".outputs.")
+    title = CHECK_TITLES.get(check, check)
+    return f"{title}, output {output}" if output else title
+
+
 def training_section(training: Mapping[str, object]) -> list[str]:
     r"""The share of checked points with :math:`|\mu - \psi| \le \beta^{1/2}\sigma`, per
-    posterior of the first training seed (one per ``training.targets`` entry) and per check,
-    next to the share a calibrated posterior gives; the calibration of every seed at
-    k = 1, 2, 3 has a section of its own (:mod:`flatgp_torch.report.evidence`)."""
+    posterior of the first training seed (one per ``training.targets`` entry) and per check
+    (pooled, and per flat output of a plant with several), next to the share a calibrated
+    posterior gives; the calibration of every seed at k = 1, 2, 3 has a section of its own
+    (:mod:`flatgp_torch.report.evidence`)."""
     posteriors = _checked_posteriors(training)
     if not posteriors:
         return []
     checks = list(dict.fromkeys(key for _, _, found in posteriors for key in found))
     body = []
     for targets, beta_half, found in posteriors:
-        calibrated = (
-            f"{100 * calibrated_coverage(beta_half):.1f}%"
-            if isinstance(beta_half, (int, float))
-            else "—"
+        calibrated = percent_text(
+            calibrated_coverage(beta_half) if isinstance(beta_half, (int, float)) else None
         )
-        shares = [f"{100 * found[key]:.1f}%" if key in found else "—" for key in checks]
+        shares = [percent_text(found.get(key)) for key in checks]
         body.append([targets, cell_text(beta_half), *shares, calibrated])
     return [
         "## Bound coverage away from the training data",
@@ -144,7 +155,7 @@ def training_section(training: Mapping[str, object]) -> list[str]:
             [
                 "posterior (targets)",
                 "beta^(1/2)",
-                *(CHECK_TITLES.get(k, k) for k in checks),
+                *map(_check_title, checks),
                 "calibrated",
             ],
             body,

@@ -24,18 +24,21 @@ import numpy as np
 
 from flatgp_torch.figures import XYSeries, xy_panels, xy_plot
 from flatgp_torch.report.calibration import COVERAGE_SCALES, nominal_level
-from flatgp_torch.report.labels import CHECK_TITLES, controller_order, display_name, plural
-from flatgp_torch.report.markdown import cell_text, table
+from flatgp_torch.report.labels import (
+    CHECK_TITLES,
+    controller_order,
+    display_name,
+    hyperparameter_rows,
+    plural,
+)
+from flatgp_torch.report.markdown import cell_text, percent_text, table
 from flatgp_torch.report.results import is_timed
 from flatgp_torch.report.statistics import GuaranteeSummary
 
 __all__ = [
     "bound_coverage_section",
     "calibration_section",
-    "coordinate_name",
     "guarantee_section",
-    "hyperparameter_name",
-    "hyperparameter_rows",
     "learned_model_section",
     "seed_count_note",
     "sweep_section",
@@ -47,35 +50,6 @@ _SERIES_COLORS = (
     "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
     "tab:gray", "tab:olive", "tab:cyan",
 )  # fmt: skip
-
-
-def coordinate_name(index: int) -> str:
-    """Flat-state coordinate ``index`` of :math:`z = (y, y', y'', \\dots)`: ``y``, ``y'``, ..."""
-    return "y" + "'" * index if index < 4 else f"y^({index})"
-
-
-def hyperparameter_name(key: str) -> str:
-    """A readable name of a GPyTorch parameter path, e.g. ``alpha outputscale``."""
-    if key.startswith("likelihood"):
-        return "noise variance"
-    parts = [p for p in key.split(".") if p not in ("covar_module", "base_kernel")]
-    parts = [p.replace("_kernels", "").replace("_kernel", "") for p in parts]
-    if len(parts) >= 2 and parts[1].isdigit():  # beta_kernels.0 -> beta_0
-        parts = [f"{parts[0]}_{parts[1]}", *parts[2:]]
-    return " ".join(parts)
-
-
-def hyperparameter_rows(hyperparameters: Mapping[str, object]) -> dict[str, float]:
-    """Hyperparameters by readable name, one entry per element (``alpha lengthscale of y'``)."""
-    rows: dict[str, float] = {}
-    for key, value in hyperparameters.items():
-        flat = np.ravel(np.asarray(value, dtype=np.float64))
-        name = hyperparameter_name(key)
-        if flat.size == 1:
-            rows[name] = float(flat[0])
-        else:
-            rows.update({f"{name} of {coordinate_name(i)}": float(v) for i, v in enumerate(flat)})
-    return rows
 
 
 def learned_model_section(summaries: Mapping[str, Mapping[str, object]]) -> list[str]:
@@ -253,10 +227,6 @@ def sweep_section(rows: Sequence[Mapping[str, object]], figures_dir: Path) -> li
     return lines
 
 
-def _percent(value: float | None) -> str:
-    return "—" if value is None else f"{100 * value:.1f}%"
-
-
 def guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
     """The guarantee checks of one state-feedback setting, one row per controller and bounds."""
     body = [
@@ -265,7 +235,7 @@ def guarantee_section(summaries: Sequence[GuaranteeSummary]) -> list[str]:
             "bounded" if s.constrained else "unbounded",
             f"{100 * s.clf_rate_mean:.1f}%",
             f"{100 * s.clf_rate_min:.1f}%",
-            _percent(s.slack_active_mean),
+            percent_text(s.slack_active_mean),
             str(s.fallbacks),
             f"{100 * s.saturation_mean:.1f}%",
             "—" if s.total_variation_mean is None else f"{s.total_variation_mean:.3g}",
@@ -297,8 +267,8 @@ def bound_coverage_section(records: Sequence[Mapping[str, object]]) -> list[str]
         return []
     body = [
         [display_name(str(r["controller"])), str(r["state_feedback"]), cell_text(r["rollouts"]),
-         _percent(r["coverage"]), _percent(r["worst_rollout"]), _percent(r.get("at_cap")),
-         _percent(r["probability"])]
+         percent_text(r["coverage"]), percent_text(r["worst_rollout"]), percent_text(r.get("at_cap")),
+         percent_text(r["probability"])]
         for r in records
     ]  # fmt: skip
     return [

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from statistics import median
 
 from flatgp_torch.report.labels import CHECK_TITLES
-from flatgp_torch.report.markdown import cell_text, table
+from flatgp_torch.report.markdown import cell_text, percent_text, table
 
 __all__ = ["inverse_gp_section"]
 
@@ -32,10 +32,6 @@ def _checks(summaries: Mapping[str, Mapping[str, object]]) -> dict[str, Mapping[
     }
 
 
-def _percent(value: object) -> str:
-    return f"{100 * value:.1f}%" if isinstance(value, (int, float)) else "—"
-
-
 def _targets_line(targets: str, checks: list[Mapping[str, object]]) -> str:
     """One sentence on the posteriors trained on ``targets``, pooled over them."""
     learned = median(float(c["denominator_median"]) for c in checks)
@@ -45,8 +41,8 @@ def _targets_line(targets: str, checks: list[Mapping[str, object]]) -> str:
     return (
         f"- {targets} targets ({len(checks)} posterior{'s' * (len(checks) != 1)}, "
         f"{CHECK_TITLES[_CHECK]}): learned 1 + dmu/dv {learned:.3g} where {due:.3g} is due "
-        f"(medians), <= 0 at {_percent(nonpositive)} of the points, the bound at its cap "
-        f"at {_percent(at_cap)}."
+        f"(medians), <= 0 at {percent_text(nonpositive)} of the points, the bound at its cap "
+        f"at {percent_text(at_cap)}."
     )
 
 
@@ -66,8 +62,8 @@ def inverse_gp_section(summaries: Mapping[str, Mapping[str, object]]) -> list[st
                 key, CHECK_TITLES.get(name, name), cell_text(check.get("num_points")),
                 cell_text(check.get("rmse")), cell_text(check.get("denominator_median")),
                 cell_text(check.get("denominator_true_median")),
-                _percent(check.get("denominator_nonpositive")), cell_text(check.get("bound_median")),
-                _percent(check.get("bound_at_cap")),
+                percent_text(check.get("denominator_nonpositive")), cell_text(check.get("bound_median")),
+                percent_text(check.get("bound_at_cap")),
             ])  # fmt: skip
             if name == _CHECK:
                 by_targets.setdefault(key.partition("/")[2] or key, []).append(check)

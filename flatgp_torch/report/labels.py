@@ -1,5 +1,5 @@
 """How the report names and orders what it shows: controllers, bound settings, scenarios, durations,
-the samples a posterior was checked on.
+the samples a posterior was checked on, flat-state coordinates and GP hyperparameters.
 
 The five controllers of the paper and the variants the shipped configs run next to them (the
 exact-bound robust LQR, and the cvxpy + Clarabel timing entries by their labels
@@ -11,7 +11,9 @@ in the order it first appears, shown as given.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+
+import numpy as np
 
 from flatgp_torch.report.results import Bounds, Scenario
 
@@ -21,8 +23,11 @@ __all__ = [
     "bounds_sort_key",
     "bounds_text",
     "controller_order",
+    "coordinate_name",
     "display_name",
     "format_seconds",
+    "hyperparameter_name",
+    "hyperparameter_rows",
     "plural",
     "scenario_text",
 ]
@@ -109,3 +114,32 @@ def plural(count: int, noun: str) -> str:
     if count == 1:
         return f"{count} {noun}"
     return f"{count} {noun}es" if noun.endswith(("s", "ch", "sh", "x")) else f"{count} {noun}s"
+
+
+def coordinate_name(index: int) -> str:
+    """Flat-state coordinate ``index`` of :math:`z = (y, y', y'', \\dots)`: ``y``, ``y'``, ..."""
+    return "y" + "'" * index if index < 4 else f"y^({index})"
+
+
+def hyperparameter_name(key: str) -> str:
+    """A readable name of a GPyTorch parameter path, e.g. ``alpha outputscale``."""
+    if key.startswith("likelihood"):
+        return "noise variance"
+    parts = [p for p in key.split(".") if p not in ("covar_module", "base_kernel")]
+    parts = [p.replace("_kernels", "").replace("_kernel", "") for p in parts]
+    if len(parts) >= 2 and parts[1].isdigit():  # beta_kernels.0 -> beta_0
+        parts = [f"{parts[0]}_{parts[1]}", *parts[2:]]
+    return " ".join(parts)
+
+
+def hyperparameter_rows(hyperparameters: Mapping[str, object]) -> dict[str, float]:
+    """Hyperparameters by readable name, one entry per element (``alpha lengthscale of y'``)."""
+    rows: dict[str, float] = {}
+    for key, value in hyperparameters.items():
+        flat = np.ravel(np.asarray(value, dtype=np.float64))
+        name = hyperparameter_name(key)
+        if flat.size == 1:
+            rows[name] = float(flat[0])
+        else:
+            rows.update({f"{name} of {coordinate_name(i)}": float(v) for i, v in enumerate(flat)})
+    return rows

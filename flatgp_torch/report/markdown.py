@@ -4,9 +4,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-__all__ = ["cell_text", "table"]
+__all__ = ["cell_text", "percent_text", "table"]
 
 _MAX_LISTED = 10
+
+
+def percent_text(value: object) -> str:
+    """A share as a percentage with one decimal (``0.125`` -> ``12.5%``); ``—`` for anything
+    that is not a number (``None``, a missing record)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return "—"
+    return f"{100 * value:.1f}%"
 
 
 def cell_text(value: object) -> str:

@@ -114,3 +114,10 @@ def test_controller_refuses_a_forward_posterior():
     clf = lqr_clf(3, Q=[20.0, 15.0, 5.0], R=0.1)
     with pytest.raises(TypeError, match="inverse GP"):
         InverseRobustLQR(SimpleNamespace(affine_form=lambda z: None), nominal, clf)
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.1])
+def test_a_non_finite_w_has_no_direction(eps) -> None:
+    settings = RobustSettings(boundary_layer=eps)
+    assert all(math.isnan(settings.direction(w)) for w in (math.nan, math.inf, -math.inf))
+    assert settings.direction(0.0) == 0.0

@@ -27,7 +27,8 @@ def _inputs(spreads, u_rms=0.2, points=250):
     return z, u
 
 
-# seed 0's exact-target fit of the paper config on an AVX-512 CPU (final MLL per point)
+# synthetic: the final MLLs per point of seed 0's exact-target fit of the paper config (AVX-512),
+# made-up hyperparameters (two groups of restarts, lengthscale of y 19.6x apart)
 FIT = {
     "final_mll_per_point": [5.57062, 5.56554, 5.56371, 5.57058],
     "best_restart": 0,
@@ -130,3 +131,19 @@ def test_the_learned_model_table_names_the_near_tied_restarts() -> None:
     assert rows["| 0/exact"].endswith("| 3 (0.01 nats, alpha lengthscale of y 19.6x) |")
     assert rows["| 1/exact"].endswith("| none |")
     assert rows["| 0/ekf"].endswith("| — |")  # a run from before the check
+
+
+def test_one_beta_block_shared_by_two_inputs_is_floored_by_their_summed_power() -> None:
+    """Inputs of power 0.25 each, noise 0.01: the shared block's floor is 0.01 x 0.01 / 0.5 =
+    2e-4, so outputscales 2.5e-4 and 2.5e-3 stay 10x apart (input 0's power alone would floor
+    at 4e-4 and give 6.25x)."""
+    hyperparameters = [
+        {"likelihood.noise_covar.noise": [0.01], "covar_module.beta_kernels.0.outputscale": value}
+        for value in (2.5e-4, 2.5e-3)
+    ]
+    fit = {"final_mll_per_point": [1.0, 1.0], "best_restart": 0,
+           "restart_hyperparameters": hyperparameters}  # fmt: skip
+    z = np.linspace(0.0, 1.0, 100)[:, None]
+    u = np.full((100, 2), 0.5)
+    (tie,) = near_tied_restarts(fit, z, u)
+    assert tie["parameter"] == "beta_0 outputscale" and tie["ratio"] == pytest.approx(10.0)

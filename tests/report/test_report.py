@@ -306,3 +306,20 @@ def test_the_coverage_table_has_a_row_per_posterior_of_the_first_seed() -> None:
     assert f"| ekf | 2 | 100.0% | 25.0% | {100 * math.erf(2 / math.sqrt(2)):.1f}% |" in lines
     assert f"| exact | 3 | 24.0% | 50.0% | {100 * math.erf(3 / math.sqrt(2)):.1f}% |" in lines
     assert training_section({"num_train": 250}) == []
+
+
+def test_the_coverage_table_shows_each_flat_output_of_a_multi_output_posterior() -> None:
+    from flatgp_torch.report.context import training_section
+
+    summary = {
+        "targets": "exact",
+        "beta_half": 2.0,
+        "held_out": {
+            "coverage": 0.5,
+            "outputs": {"x": {"coverage": 0.25}, "z": {"coverage": 0.75}},
+        },
+    }
+    lines = training_section(summary)
+    header = next(line for line in lines if line.startswith("| posterior"))
+    assert "| held-out block | held-out block, output x | held-out block, output z |" in header
+    assert any(line.startswith("| exact | 2 | 50.0% | 25.0% | 75.0% |") for line in lines)
